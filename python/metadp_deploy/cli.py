@@ -1,0 +1,86 @@
+"""The ``metadp-deploy`` command: a thin dispatcher over :mod:`metadp_deploy.commands`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+from types import ModuleType
+
+from metadp_deploy import __version__
+from metadp_deploy.logs import setup_logging
+
+logger = logging.getLogger(__name__)
+
+# (command name, module under metadp_deploy.commands), in the order ``--help`` lists them.
+COMMANDS: tuple[tuple[str, str], ...] = (
+    ("run", "run"),
+    ("eval", "eval"),
+    ("train", "train"),
+    ("sim-demos", "sim_demos"),
+    ("data", "data"),
+    ("viz-meta", "viz_meta"),
+    ("calibrate", "calibrate"),
+    ("board", "board"),
+    ("capture", "capture"),
+    ("emulate", "emulate"),
+    ("node", "node"),
+    ("bench", "bench"),
+)
+
+
+def _load(module: str) -> ModuleType | None:
+    name = f"metadp_deploy.commands.{module}"
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as exc:
+        if exc.name == name:
+            return None
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser with one sub-parser per available command."""
+    parser = argparse.ArgumentParser(
+        prog="metadp-deploy",
+        description="MetaDP deployment stack: twin, training, calibration, capture and the robot runtime.",
+    )
+    parser.add_argument("--version", action="version", version=f"metadp-deploy {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v: debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module_name in COMMANDS:
+        module = _load(module_name)
+        if module is None:
+            continue
+        cmd = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.configure(cmd)
+        cmd.set_defaults(_main=module.main)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script. Returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    setup_logging(args.verbose, quiet=args.quiet)
+    if not hasattr(args, "_main"):
+        parser.print_help()
+        return 2
+    try:
+        code: int = args._main(args)
+    except KeyboardInterrupt:
+        logger.warning("interrupted")
+        return 130
+    except (ValueError, TypeError, OSError, ImportError, RuntimeError) as exc:
+        # User-facing errors (bad input, missing file, missing extra, refused robot command) end the
+        # command with their message; -v shows the traceback as well.
+        logger.error("%s: %s", type(exc).__name__, exc, exc_info=args.verbose > 0)
+        return 1
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Sets everything up on a fresh machine (CPython 3.11 + a Rust toolchain) and runs the whole test suite:
+# Rust unit tests, lint and type checks, then pytest. Usage: bash scripts/test.sh [pytest args...]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${VENV:-.venv}
+if [ ! -x "$VENV/bin/python" ]; then
+  python3 -m venv "$VENV"
+fi
+"$VENV/bin/python" -m pip install -q --upgrade pip
+# Editable install: builds the Rust extension (release profile) and installs every extra the tests use.
+"$VENV/bin/python" -m pip install -q -e '.[all]'
+export PATH="$PWD/$VENV/bin:$PATH"
+
+echo "== cargo test / clippy"
+cargo test -q -p pointproc
+cargo clippy -q -p pointproc --all-targets -- -D warnings
+cargo clippy -q -p pointproc --all-targets --features python -- -D warnings
+
+echo "== ruff / mypy / stubtest"
+ruff check python tests benches sim
+ruff format --check python tests benches sim
+mypy
+python -m mypy.stubtest metadp_deploy._pointproc
+
+echo "== pytest"
+python -m pytest "$@"
