@@ -17,7 +17,9 @@ impl Intrinsics {
     /// Validate a row-major 3×3 `K`: finite, `fx, fy > 0`, last row `[0, 0, 1]`, `K[1][0] == 0`.
     pub fn from_matrix(k: &[f64; 9]) -> Result<Self> {
         if k.iter().any(|v| !v.is_finite()) {
-            return Err(Error::value(format!("K: expected finite values, got {k:?}")));
+            return Err(Error::value(format!(
+                "K: expected finite values, got {k:?}"
+            )));
         }
         if k[0] <= 0.0 || k[4] <= 0.0 {
             return Err(Error::value(format!(
@@ -30,7 +32,13 @@ impl Intrinsics {
                 "K: expected a pinhole matrix with K[1,0]=0 and last row [0, 0, 1], got {k:?}"
             )));
         }
-        Ok(Intrinsics { fx: k[0], fy: k[4], cx: k[2], cy: k[5], skew: k[1] })
+        Ok(Intrinsics {
+            fx: k[0],
+            fy: k[4],
+            cx: k[2],
+            cy: k[5],
+            skew: k[1],
+        })
     }
 }
 
@@ -50,7 +58,9 @@ impl Pose {
     /// `[0, 0, 0, 1]`.
     pub fn from_matrix(m: &[f64; 16]) -> Result<Self> {
         if m.iter().any(|v| !v.is_finite()) {
-            return Err(Error::value("T_world_cam: expected finite values, got NaN or inf".to_string()));
+            return Err(Error::value(
+                "T_world_cam: expected finite values, got NaN or inf".to_string(),
+            ));
         }
         if m[12] != 0.0 || m[13] != 0.0 || m[14] != 0.0 || (m[15] - 1.0).abs() > 1e-9 {
             return Err(Error::value(format!(
@@ -67,20 +77,27 @@ impl Pose {
                 worst = worst.max((dot - want).abs());
             }
         }
-        let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+        let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+            - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
             + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
         if worst > ORTHONORMAL_TOL || (det - 1.0).abs() > ORTHONORMAL_TOL {
             return Err(Error::value(format!(
                 "T_world_cam: the rotation block is not orthonormal with det +1 (max |RᵀR−I| = {worst:.3e}, det = {det:.6})"
             )));
         }
-        Ok(Pose { r, t: [m[3], m[7], m[11]] })
+        Ok(Pose {
+            r,
+            t: [m[3], m[7], m[11]],
+        })
     }
 
     /// The identity pose.
     #[must_use]
     pub fn identity() -> Self {
-        Pose { r: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], t: [0.0; 3] }
+        Pose {
+            r: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            t: [0.0; 3],
+        }
     }
 }
 
@@ -96,7 +113,9 @@ impl Aabb {
     pub fn new(lo: [f32; 3], hi: [f32; 3]) -> Result<Self> {
         for i in 0..3 {
             if lo[i].is_nan() || hi[i].is_nan() {
-                return Err(Error::value(format!("box: bounds must not be NaN, got lo={lo:?} hi={hi:?}")));
+                return Err(Error::value(format!(
+                    "box: bounds must not be NaN, got lo={lo:?} hi={hi:?}"
+                )));
             }
             if lo[i] >= hi[i] {
                 return Err(Error::value(format!(
@@ -111,6 +130,11 @@ impl Aabb {
     #[inline(always)]
     #[must_use]
     pub fn contains(&self, x: f32, y: f32, z: f32) -> bool {
-        (x >= self.lo[0]) & (x <= self.hi[0]) & (y >= self.lo[1]) & (y <= self.hi[1]) & (z >= self.lo[2]) & (z <= self.hi[2])
+        (x >= self.lo[0])
+            & (x <= self.hi[0])
+            & (y >= self.lo[1])
+            & (y <= self.hi[1])
+            & (z >= self.lo[2])
+            & (z <= self.hi[2])
     }
 }

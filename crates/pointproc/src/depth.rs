@@ -1,0 +1,432 @@
+//! Depth image → world points: organized maps and compact, cropped clouds, for one or several cameras.
+//!
+//! Per pixel `(u, v)` with depth `z` (metres) the camera point is `[(u − cx − s·ŷ)/fx · z, ŷ · z, z]`
+//! with `ŷ = (v − cy)/fy` (`s` the skew), and the world point is `R · p_cam + t`. Rewritten as
+//! `a(u) · z + b(v) · z + t`, with `a(u) = R[:,0] · (u − cx)/fx` cached per column and
+//! `b(v) = R[:,1] · ŷ + R[:,2] − R[:,0] · s·ŷ/fx` per row, so each pixel costs three fused terms.
+
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::geometry::{Aabb, Intrinsics, Pose};
+use crate::pool;
+
+/// Depth samples of one image, row-major.
+#[derive(Debug, Clone, Copy)]
+pub enum DepthImage<'a> {
+    /// Sensor units; metres = value × `depth_scale`; 0 = no reading.
+    U16(&'a [u16]),
+    /// Metres; NaN or ≤ 0 = no reading.
+    F32(&'a [f32]),
+}
+
+impl DepthImage<'_> {
+    fn len(&self) -> usize {
+        match self {
+            DepthImage::U16(d) => d.len(),
+            DepthImage::F32(d) => d.len(),
+        }
+    }
+}
+
+/// One camera frame: depth, size, intrinsics, camera-to-world pose, depth scale.
+#[derive(Debug, Clone, Copy)]
+pub struct DepthFrame<'a> {
+    pub depth: DepthImage<'a>,
+    pub width: usize,
+    pub height: usize,
+    pub intrinsics: Intrinsics,
+    pub pose: Pose,
+    /// Metres per depth unit (must be 1.0 for `F32` depth).
+    pub depth_scale: f64,
+}
+
+/// Validity range and optional workspace box.
+#[derive(Debug, Clone, Copy)]
+pub struct Filter {
+    pub min_depth: f32,
+    pub max_depth: f32,
+    pub bbox: Option<Aabb>,
+}
+
+impl Filter {
+    /// Validate: finite `0 <= min_depth < max_depth`.
+    pub fn new(min_depth: f64, max_depth: f64, bbox: Option<Aabb>) -> Result<Self> {
+        if !(min_depth.is_finite() && max_depth.is_finite())
+            || min_depth < 0.0
+            || max_depth <= min_depth
+        {
+            return Err(Error::value(format!(
+                "min_depth/max_depth: expected finite 0 <= min_depth < max_depth, got {min_depth}, {max_depth}"
+            )));
+        }
+        Ok(Filter {
+            min_depth: min_depth as f32,
+            max_depth: max_depth as f32,
+            bbox,
+        })
+    }
+}
+
+impl<'a> DepthFrame<'a> {
+    /// Validate sizes and the depth scale.
+    pub fn new(
+        depth: DepthImage<'a>,
+        width: usize,
+        height: usize,
+        intrinsics: Intrinsics,
+        pose: Pose,
+        depth_scale: f64,
+    ) -> Result<Self> {
+        if width == 0 || height == 0 {
+            return Err(Error::value(format!(
+                "depth: expected a non-empty image, got {height}x{width}"
+            )));
+        }
+        if depth.len() != width * height {
+            return Err(Error::value(format!(
+                "depth: expected {} samples for a {height}x{width} image, got {}",
+                width * height,
+                depth.len()
+            )));
+        }
+        if !depth_scale.is_finite() || depth_scale <= 0.0 {
+            return Err(Error::value(format!(
+                "depth_scale: expected a positive finite number, got {depth_scale}"
+            )));
+        }
+        if matches!(depth, DepthImage::F32(_)) && (depth_scale - 1.0).abs() > 1e-12 {
+            return Err(Error::value(format!(
+                "depth_scale: float32 depth is in metres and needs depth_scale=1.0, got {depth_scale}"
+            )));
+        }
+        Ok(DepthFrame {
+            depth,
+            width,
+            height,
+            intrinsics,
+            pose,
+            depth_scale,
+        })
+    }
+}
+
+/// Per-frame cached rays.
+struct Rays {
+    /// Column terms `R[:,0]·(u−cx)/fx`, one array per world axis, length `width`.
+    ax: Vec<f32>,
+    ay: Vec<f32>,
+    az: Vec<f32>,
+    /// Row terms, length `height`.
+    bx: Vec<f32>,
+    by: Vec<f32>,
+    bz: Vec<f32>,
+    t: [f32; 3],
+}
+
+impl Rays {
+    fn new(f: &DepthFrame<'_>) -> Self {
+        let k = f.intrinsics;
+        let r = f.pose.r;
+        let (mut ax, mut ay, mut az) = (
+            Vec::with_capacity(f.width),
+            Vec::with_capacity(f.width),
+            Vec::with_capacity(f.width),
+        );
+        for u in 0..f.width {
+            let xn = (u as f64 - k.cx) / k.fx;
+            ax.push((r[0][0] * xn) as f32);
+            ay.push((r[1][0] * xn) as f32);
+            az.push((r[2][0] * xn) as f32);
+        }
+        let (mut bx, mut by, mut bz) = (
+            Vec::with_capacity(f.height),
+            Vec::with_capacity(f.height),
+            Vec::with_capacity(f.height),
+        );
+        for v in 0..f.height {
+            let yn = (v as f64 - k.cy) / k.fy;
+            let sk = -k.skew * yn / k.fx;
+            bx.push((r[0][1] * yn + r[0][2] + r[0][0] * sk) as f32);
+            by.push((r[1][1] * yn + r[1][2] + r[1][0] * sk) as f32);
+            bz.push((r[2][1] * yn + r[2][2] + r[2][0] * sk) as f32);
+        }
+        let t = [f.pose.t[0] as f32, f.pose.t[1] as f32, f.pose.t[2] as f32];
+        Rays {
+            ax,
+            ay,
+            az,
+            bx,
+            by,
+            bz,
+            t,
+        }
+    }
+}
+
+/// Metres for one row of depth samples (NaN where there is no reading or outside the range).
+#[inline(always)]
+fn row_depth(frame: &DepthFrame<'_>, v: usize, filter: &Filter, z: &mut [f32]) {
+    let w = frame.width;
+    let (lo, hi) = (filter.min_depth, filter.max_depth);
+    match frame.depth {
+        DepthImage::U16(d) => {
+            let scale = frame.depth_scale as f32;
+            for (zo, &di) in z.iter_mut().zip(&d[v * w..(v + 1) * w]) {
+                let m = f32::from(di) * scale;
+                *zo = if di != 0 && m >= lo && m <= hi {
+                    m
+                } else {
+                    f32::NAN
+                };
+            }
+        }
+        DepthImage::F32(d) => {
+            for (zo, &m) in z.iter_mut().zip(&d[v * w..(v + 1) * w]) {
+                // NaN compares false, so NaN depth is rejected here as well.
+                *zo = if m > 0.0 && m >= lo && m <= hi {
+                    m
+                } else {
+                    f32::NAN
+                };
+            }
+        }
+    }
+}
+
+/// World coordinates for row `v` into `out` (`3·width`, xyz interleaved), NaN where invalid or cropped.
+#[inline(always)]
+fn row_world(
+    frame: &DepthFrame<'_>,
+    rays: &Rays,
+    v: usize,
+    filter: &Filter,
+    z: &mut [f32],
+    out: &mut [f32],
+) {
+    row_depth(frame, v, filter, z);
+    let (bx, by, bz) = (rays.bx[v], rays.by[v], rays.bz[v]);
+    let [tx, ty, tz] = rays.t;
+    let iter = out
+        .chunks_exact_mut(3)
+        .zip(z.iter())
+        .zip(rays.ax.iter().zip(rays.ay.iter()).zip(rays.az.iter()));
+    match filter.bbox {
+        None => {
+            for ((o, &zi), ((&axu, &ayu), &azu)) in iter {
+                o[0] = (axu + bx) * zi + tx;
+                o[1] = (ayu + by) * zi + ty;
+                o[2] = (azu + bz) * zi + tz;
+            }
+        }
+        Some(b) => {
+            for ((o, &zi), ((&axu, &ayu), &azu)) in iter {
+                let x = (axu + bx) * zi + tx;
+                let y = (ayu + by) * zi + ty;
+                let zz = (azu + bz) * zi + tz;
+                let keep = b.contains(x, y, zz);
+                o[0] = if keep { x } else { f32::NAN };
+                o[1] = if keep { y } else { f32::NAN };
+                o[2] = if keep { zz } else { f32::NAN };
+            }
+        }
+    }
+}
+
+/// Organized `(H, W, 3)` world map into `out` (length `3·H·W`), NaN where invalid or outside the box.
+pub fn organized(frame: &DepthFrame<'_>, filter: &Filter, out: &mut [f32]) -> Result<()> {
+    let (w, h) = (frame.width, frame.height);
+    if out.len() != 3 * w * h {
+        return Err(Error::value(format!(
+            "output: expected {} floats, got {}",
+            3 * w * h,
+            out.len()
+        )));
+    }
+    let rays = Rays::new(frame);
+    let rows_per_chunk = rows_per_chunk(h, w);
+    pool::install(|| {
+        out.par_chunks_mut(3 * w * rows_per_chunk)
+            .enumerate()
+            .for_each(|(c, chunk)| {
+                let mut z = vec![0.0_f32; w];
+                for (i, row) in chunk.chunks_exact_mut(3 * w).enumerate() {
+                    row_world(frame, &rays, c * rows_per_chunk + i, filter, &mut z, row);
+                }
+            });
+    });
+    Ok(())
+}
+
+fn rows_per_chunk(h: usize, w: usize) -> usize {
+    // About 16k pixels a task: enough work to amortise scheduling, enough tasks to balance.
+    (16_384 / w.max(1)).clamp(1, h.max(1))
+}
+
+/// Compact points of one chunk of rows.
+struct Chunk {
+    points: Vec<f32>,
+    pixels: Vec<i64>,
+    count: usize,
+}
+
+fn compact_rows(
+    frame: &DepthFrame<'_>,
+    rays: &Rays,
+    filter: &Filter,
+    rows: std::ops::Range<usize>,
+) -> Chunk {
+    let w = frame.width;
+    let n_px = w * rows.len();
+    // Branch-free compaction: every pixel is written at the current end, which only advances for kept
+    // points; the buffers therefore need room for all pixels of the chunk.
+    let mut points = vec![0.0_f32; 3 * n_px + 3];
+    let mut pixels = vec![0_i64; n_px + 1];
+    let mut z = vec![0.0_f32; w];
+    let mut row = vec![0.0_f32; 3 * w];
+    let mut n = 0usize;
+    for v in rows {
+        row_world(frame, rays, v, filter, &mut z, &mut row);
+        let base = (v * w) as i64;
+        for (u, p) in row.chunks_exact(3).enumerate() {
+            points[3 * n] = p[0];
+            points[3 * n + 1] = p[1];
+            points[3 * n + 2] = p[2];
+            pixels[n] = base + u as i64;
+            n += usize::from(!p[0].is_nan());
+        }
+    }
+    Chunk {
+        points,
+        pixels,
+        count: n,
+    }
+}
+
+/// A compact cloud: `points` (`3·N`, xyz interleaved), `pixels` (flat `v·W + u`), `cameras` (frame index).
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Compact {
+    pub points: Vec<f32>,
+    pub pixels: Vec<i64>,
+    pub cameras: Vec<i32>,
+}
+
+/// Compact cloud of several frames, merged in frame order then pixel order.
+pub fn compact(frames: &[DepthFrame<'_>], filter: &Filter) -> Compact {
+    let rays: Vec<Rays> = frames.iter().map(Rays::new).collect();
+    // One task per (frame, chunk of rows).
+    let mut tasks: Vec<(usize, std::ops::Range<usize>)> = Vec::new();
+    for (i, f) in frames.iter().enumerate() {
+        let step = rows_per_chunk(f.height, f.width);
+        let mut r = 0;
+        while r < f.height {
+            tasks.push((i, r..(r + step).min(f.height)));
+            r += step;
+        }
+    }
+    pool::install(|| {
+        let chunks: Vec<Chunk> = tasks
+            .par_iter()
+            .map(|(i, rows)| compact_rows(&frames[*i], &rays[*i], filter, rows.clone()))
+            .collect();
+        let total: usize = chunks.iter().map(|c| c.count).sum();
+        let mut out = Compact {
+            points: vec![0.0; 3 * total],
+            pixels: vec![0; total],
+            cameras: vec![0; total],
+        };
+        // Disjoint output slices per chunk, filled in parallel.
+        let mut p_rest: &mut [f32] = &mut out.points;
+        let mut i_rest: &mut [i64] = &mut out.pixels;
+        let mut c_rest: &mut [i32] = &mut out.cameras;
+        let mut jobs = Vec::with_capacity(chunks.len());
+        for (chunk, (cam, _)) in chunks.iter().zip(&tasks) {
+            let (p, pr) = std::mem::take(&mut p_rest).split_at_mut(3 * chunk.count);
+            let (ix, ir) = std::mem::take(&mut i_rest).split_at_mut(chunk.count);
+            let (c, cr) = std::mem::take(&mut c_rest).split_at_mut(chunk.count);
+            p_rest = pr;
+            i_rest = ir;
+            c_rest = cr;
+            jobs.push((chunk, *cam, p, ix, c));
+        }
+        jobs.into_par_iter().for_each(|(chunk, cam, p, ix, c)| {
+            p.copy_from_slice(&chunk.points[..3 * chunk.count]);
+            ix.copy_from_slice(&chunk.pixels[..chunk.count]);
+            c.fill(cam as i32);
+        });
+        out
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn k() -> Intrinsics {
+        Intrinsics::from_matrix(&[500.0, 0.0, 3.5, 0.0, 500.0, 2.5, 0.0, 0.0, 1.0]).unwrap()
+    }
+
+    #[test]
+    fn identity_pose_gives_camera_points() {
+        let depth: Vec<u16> = (0..48).map(|i| if i == 5 { 0 } else { 1000 + i }).collect();
+        let f =
+            DepthFrame::new(DepthImage::U16(&depth), 8, 6, k(), Pose::identity(), 0.001).unwrap();
+        let filt = Filter::new(0.0, 10.0, None).unwrap();
+        let mut out = vec![0.0; 3 * 48];
+        organized(&f, &filt, &mut out).unwrap();
+        for v in 0..6 {
+            for u in 0..8 {
+                let i = v * 8 + u;
+                let p = &out[3 * i..3 * i + 3];
+                if i == 5 {
+                    assert!(p.iter().all(|x| x.is_nan()));
+                    continue;
+                }
+                let z = f64::from(depth[i]) * 0.001;
+                let want = [
+                    (u as f64 - 3.5) / 500.0 * z,
+                    (v as f64 - 2.5) / 500.0 * z,
+                    z,
+                ];
+                for a in 0..3 {
+                    assert!(
+                        (f64::from(p[a]) - want[a]).abs() < 1e-6,
+                        "pixel {i} axis {a}"
+                    );
+                }
+            }
+        }
+        let c = compact(&[f], &filt);
+        assert_eq!(c.pixels.len(), 47);
+        assert!(!c.pixels.contains(&5));
+        assert_eq!(&c.points[..3], &out[..3]);
+    }
+
+    #[test]
+    fn box_and_range_filter() {
+        let depth = vec![0.5_f32, 1.0, 2.0, f32::NAN, -1.0, 0.0];
+        let f = DepthFrame::new(DepthImage::F32(&depth), 6, 1, k(), Pose::identity(), 1.0).unwrap();
+        let filt = Filter::new(
+            0.6,
+            3.0,
+            Some(Aabb::new([-10.0; 3], [10.0, 10.0, 1.5]).unwrap()),
+        )
+        .unwrap();
+        let c = compact(&[f], &filt);
+        assert_eq!(c.pixels, vec![1]);
+    }
+
+    #[test]
+    fn rejects_bad_sizes() {
+        let depth = vec![1_u16; 10];
+        assert!(
+            DepthFrame::new(DepthImage::U16(&depth), 4, 3, k(), Pose::identity(), 0.001).is_err()
+        );
+        assert!(
+            DepthFrame::new(DepthImage::U16(&depth), 5, 2, k(), Pose::identity(), 0.0).is_err()
+        );
+        let dz = vec![1.0_f32; 10];
+        assert!(DepthFrame::new(DepthImage::F32(&dz), 5, 2, k(), Pose::identity(), 0.001).is_err());
+        assert!(Filter::new(1.0, 0.5, None).is_err());
+    }
+}

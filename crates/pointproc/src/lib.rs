@@ -1,0 +1,16 @@
+//! pointproc: depth → world point maps, workspace cropping, exact fast farthest point sampling,
+//! voxel downsampling. The kernels are pure Rust (`cargo test` needs no Python); the Python binding
+//! lives in `py.rs` behind the `python` feature and is imported as `metadp_deploy._pointproc`.
+
+pub mod crop;
+pub mod depth;
+pub mod error;
+pub mod fps;
+pub mod geometry;
+pub mod pool;
+pub mod voxel;
+
+#[cfg(feature = "python")]
+mod py;
+
+pub use error::{Error, Result};
