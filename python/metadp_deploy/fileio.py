@@ -1,4 +1,4 @@
-"""Atomic file writes: a reader never sees a half-written file, and a failed write leaves the old one intact."""
+"""Atomic file writes: a reader never sees a half-written file; a failed write leaves the old one intact."""
 
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Literal, overload
+from typing import Literal, cast, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -89,7 +89,9 @@ def _matrix(name: str, value: ArrayLike, shape: tuple[int, int]) -> NDArray[np.f
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name}: expected a numeric {shape[0]}x{shape[1]} array, got {type(value).__name__}") from exc
+        raise TypeError(
+            f"{name}: expected a numeric {shape[0]}x{shape[1]} array, got {type(value).__name__}"
+        ) from exc
     if arr.shape != shape:
         raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
     return np.ascontiguousarray(arr)
@@ -99,13 +101,17 @@ def _depth(name: str, depth: ArrayLike, depth_scale: float) -> NDArray[np.uint16
     if not isinstance(depth, np.ndarray):
         raise TypeError(f"{name}: expected a numpy array, got {type(depth).__name__}")
     if depth.dtype not in (np.uint16, np.float32):
-        raise TypeError(f"{name}: expected dtype uint16 (sensor units) or float32 (metres), got {depth.dtype}")
+        raise TypeError(
+            f"{name}: expected dtype uint16 (sensor units) or float32 (metres), got {depth.dtype}"
+        )
     if depth.ndim != 2:
         raise ValueError(f"{name}: expected shape (H, W), got {depth.shape}")
     if depth.shape[0] == 0 or depth.shape[1] == 0:
         raise ValueError(f"{name}: expected a non-empty image, got shape {depth.shape}")
     if depth.dtype == np.float32 and depth_scale != 1.0:
-        raise ValueError(f"depth_scale: float32 depth is in metres and needs depth_scale=1.0, got {depth_scale}")
+        raise ValueError(
+            f"depth_scale: float32 depth is in metres and needs depth_scale=1.0, got {depth_scale}"
+        )
     return np.ascontiguousarray(depth)
 
 
@@ -284,7 +290,9 @@ def merge_frames(
     return PointCloud(pts, pix, cam, colors)
 
 
-def crop_box(points: NDArray[np.float32] | NDArray[np.float64], lo: ArrayLike, hi: ArrayLike) -> NDArray[np.bool_]:
+def crop_box(
+    points: NDArray[np.float32] | NDArray[np.float64], lo: ArrayLike, hi: ArrayLike
+) -> NDArray[np.bool_]:
     """Mask of the points inside the axis-aligned box ``lo <= p <= hi`` (faces included; NaN is outside).
 
     Args:
@@ -444,7 +452,7 @@ def crop_frame(
     k2[1, 2] -= r0
     rgb_c = None if rgb is None else np.ascontiguousarray(rgb[r0 : r0 + h, c0 : c0 + w])
     depth_c = None if depth is None else np.ascontiguousarray(depth[r0 : r0 + h, c0 : c0 + w])
-    return rgb_c, depth_c, k2
+    return rgb_c, cast("NDArray[np.uint16] | NDArray[np.float32] | None", depth_c), k2
 
 
 def set_num_threads(n: int | None) -> None:

@@ -233,6 +233,54 @@ fn row_world(
     }
 }
 
+type Rows = std::ops::Range<usize>;
+
+/// Per-ISA copies of the row kernels (AVX-512 / AVX2 / baseline), chosen at run time, so that one
+/// portable wheel vectorises on every x86-64 CPU.
+macro_rules! dispatch {
+    ($name:ident, $generic:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2")]
+                fn avx512($($arg: $ty),*) -> $ret { $generic($($arg),*) }
+                #[target_feature(enable = "avx2")]
+                fn avx2($($arg: $ty),*) -> $ret { $generic($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                {
+                    // SAFETY: the CPU supports the features `avx512` is compiled for (checked above).
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: as above, for AVX2.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $generic($($arg),*)
+        }
+    };
+}
+
+dispatch!(count_rows, count_rows_generic, (frame: &DepthFrame<'_>, rays: &Rays, filter: &Filter, rows: Rows) -> usize);
+dispatch!(write_rows, write_rows_generic, (frame: &DepthFrame<'_>, rays: &Rays, filter: &Filter, rows: Rows, points: &mut [f32], pixels: &mut [i64]) -> ());
+dispatch!(organized_rows, organized_rows_generic, (frame: &DepthFrame<'_>, rays: &Rays, filter: &Filter, first_row: usize, chunk: &mut [f32]) -> ());
+
+#[inline(always)]
+fn organized_rows_generic(
+    frame: &DepthFrame<'_>,
+    rays: &Rays,
+    filter: &Filter,
+    first_row: usize,
+    chunk: &mut [f32],
+) {
+    let mut z = vec![0.0_f32; frame.width];
+    for (i, row) in chunk.chunks_exact_mut(3 * frame.width).enumerate() {
+        row_world(frame, rays, first_row + i, filter, &mut z, row);
+    }
+}
+
 /// Organized `(H, W, 3)` world map into `out` (length `3·H·W`), NaN where invalid or outside the box.
 pub fn organized(frame: &DepthFrame<'_>, filter: &Filter, out: &mut [f32]) -> Result<()> {
     let (w, h) = (frame.width, frame.height);
@@ -248,12 +296,7 @@ pub fn organized(frame: &DepthFrame<'_>, filter: &Filter, out: &mut [f32]) -> Re
     pool::install(|| {
         out.par_chunks_mut(3 * w * rows_per_chunk)
             .enumerate()
-            .for_each(|(c, chunk)| {
-                let mut z = vec![0.0_f32; w];
-                for (i, row) in chunk.chunks_exact_mut(3 * w).enumerate() {
-                    row_world(frame, &rays, c * rows_per_chunk + i, filter, &mut z, row);
-                }
-            });
+            .for_each(|(c, chunk)| organized_rows(frame, &rays, filter, c * rows_per_chunk, chunk));
     });
     Ok(())
 }
@@ -263,43 +306,55 @@ fn rows_per_chunk(h: usize, w: usize) -> usize {
     (16_384 / w.max(1)).clamp(1, h.max(1))
 }
 
-/// Compact points of one chunk of rows.
-struct Chunk {
-    points: Vec<f32>,
-    pixels: Vec<i64>,
-    count: usize,
-}
-
-fn compact_rows(
+/// Number of kept points in a chunk of rows (first pass: compute, count, store nothing).
+#[inline(always)]
+fn count_rows_generic(
     frame: &DepthFrame<'_>,
     rays: &Rays,
     filter: &Filter,
     rows: std::ops::Range<usize>,
-) -> Chunk {
+) -> usize {
     let w = frame.width;
-    let n_px = w * rows.len();
-    // Branch-free compaction: every pixel is written at the current end, which only advances for kept
-    // points; the buffers therefore need room for all pixels of the chunk.
-    let mut points = vec![0.0_f32; 3 * n_px + 3];
-    let mut pixels = vec![0_i64; n_px + 1];
     let mut z = vec![0.0_f32; w];
     let mut row = vec![0.0_f32; 3 * w];
     let mut n = 0usize;
     for v in rows {
         row_world(frame, rays, v, filter, &mut z, &mut row);
-        let base = (v * w) as i64;
-        for (u, p) in row.chunks_exact(3).enumerate() {
-            points[3 * n] = p[0];
-            points[3 * n + 1] = p[1];
-            points[3 * n + 2] = p[2];
-            pixels[n] = base + u as i64;
-            n += usize::from(!p[0].is_nan());
-        }
+        n += row.chunks_exact(3).filter(|p| !p[0].is_nan()).count();
     }
-    Chunk {
-        points,
-        pixels,
-        count: n,
+    n
+}
+
+/// Second pass: recompute the chunk and write its kept points into its exact slice of the output.
+#[inline(always)]
+fn write_rows_generic(
+    frame: &DepthFrame<'_>,
+    rays: &Rays,
+    filter: &Filter,
+    rows: std::ops::Range<usize>,
+    points: &mut [f32],
+    pixels: &mut [i64],
+) {
+    let w = frame.width;
+    let mut z = vec![0.0_f32; w];
+    let mut row = vec![0.0_f32; 3 * w];
+    // Branch-free compaction into a per-row staging buffer (one slot of slack), then one copy of the
+    // kept prefix: a kept/dropped pattern that is hard to predict costs no branch mispredictions.
+    let mut stage_p = vec![0.0_f32; 3 * w + 3];
+    let mut stage_i = vec![0_i64; w + 1];
+    let mut n = 0usize;
+    for v in rows {
+        row_world(frame, rays, v, filter, &mut z, &mut row);
+        let base = (v * w) as i64;
+        let mut m = 0usize;
+        for (u, p) in row.chunks_exact(3).enumerate() {
+            stage_p[3 * m..3 * m + 3].copy_from_slice(p);
+            stage_i[m] = base + u as i64;
+            m += usize::from(!p[0].is_nan());
+        }
+        points[3 * n..3 * (n + m)].copy_from_slice(&stage_p[..3 * m]);
+        pixels[n..n + m].copy_from_slice(&stage_i[..m]);
+        n += m;
     }
 }
 
@@ -312,6 +367,9 @@ pub struct Compact {
 }
 
 /// Compact cloud of several frames, merged in frame order then pixel order.
+///
+/// Two passes over each chunk of rows (count, then write into the chunk's exact slice of the output), so
+/// no scratch buffer of the image's size is allocated; recomputing a point is cheaper than storing it.
 pub fn compact(frames: &[DepthFrame<'_>], filter: &Filter) -> Compact {
     let rays: Vec<Rays> = frames.iter().map(Rays::new).collect();
     // One task per (frame, chunk of rows).
@@ -325,33 +383,31 @@ pub fn compact(frames: &[DepthFrame<'_>], filter: &Filter) -> Compact {
         }
     }
     pool::install(|| {
-        let chunks: Vec<Chunk> = tasks
+        let counts: Vec<usize> = tasks
             .par_iter()
-            .map(|(i, rows)| compact_rows(&frames[*i], &rays[*i], filter, rows.clone()))
+            .map(|(i, rows)| count_rows(&frames[*i], &rays[*i], filter, rows.clone()))
             .collect();
-        let total: usize = chunks.iter().map(|c| c.count).sum();
+        let total: usize = counts.iter().sum();
         let mut out = Compact {
             points: vec![0.0; 3 * total],
             pixels: vec![0; total],
             cameras: vec![0; total],
         };
-        // Disjoint output slices per chunk, filled in parallel.
         let mut p_rest: &mut [f32] = &mut out.points;
         let mut i_rest: &mut [i64] = &mut out.pixels;
         let mut c_rest: &mut [i32] = &mut out.cameras;
-        let mut jobs = Vec::with_capacity(chunks.len());
-        for (chunk, (cam, _)) in chunks.iter().zip(&tasks) {
-            let (p, pr) = std::mem::take(&mut p_rest).split_at_mut(3 * chunk.count);
-            let (ix, ir) = std::mem::take(&mut i_rest).split_at_mut(chunk.count);
-            let (c, cr) = std::mem::take(&mut c_rest).split_at_mut(chunk.count);
+        let mut jobs = Vec::with_capacity(tasks.len());
+        for (&count, (cam, rows)) in counts.iter().zip(&tasks) {
+            let (p, pr) = std::mem::take(&mut p_rest).split_at_mut(3 * count);
+            let (ix, ir) = std::mem::take(&mut i_rest).split_at_mut(count);
+            let (c, cr) = std::mem::take(&mut c_rest).split_at_mut(count);
             p_rest = pr;
             i_rest = ir;
             c_rest = cr;
-            jobs.push((chunk, *cam, p, ix, c));
+            jobs.push((*cam, rows.clone(), p, ix, c));
         }
-        jobs.into_par_iter().for_each(|(chunk, cam, p, ix, c)| {
-            p.copy_from_slice(&chunk.points[..3 * chunk.count]);
-            ix.copy_from_slice(&chunk.pixels[..chunk.count]);
+        jobs.into_par_iter().for_each(|(cam, rows, p, ix, c)| {
+            write_rows(&frames[cam], &rays[cam], filter, rows, p, ix);
             c.fill(cam as i32);
         });
         out

@@ -31,7 +31,7 @@ pub enum Method {
 }
 
 /// Points per bucket at most (leaf size of the kd-tree).
-pub const LEAF_SIZE: usize = 192;
+pub const LEAF_SIZE: usize = 256;
 /// Relative margin on the box test: larger than the `f32` rounding error of a squared distance
 /// (about 5 ulp ≈ 3e-7), so a skipped box is one whose points provably keep their `d`.
 const BOX_MARGIN: f64 = 1e-6;
@@ -298,11 +298,16 @@ struct BucketTree {
 impl BucketTree {
     fn build(s: &Soa) -> Self {
         let n = s.xs.len();
-        let mut perm: Vec<u32> = (0..n as u32).collect();
+        // Packed points (x, y, z, Soa position as bits): partitioning moves 16-byte records through
+        // contiguous memory instead of chasing an index array.
+        let mut pts: Vec<[f32; 4]> = (0..n)
+            .map(|j| [s.xs[j], s.ys[j], s.zs[j], f32::from_bits(j as u32)])
+            .collect();
         let mut nodes = Vec::with_capacity(2 * n / LEAF_SIZE + 2);
+        let (lo, hi) = bounds(&pts);
         nodes.push(Node {
-            lo: [0.0; 3],
-            hi: [0.0; 3],
+            lo,
+            hi,
             start: 0,
             end: n as u32,
             left: 0,
@@ -310,12 +315,13 @@ impl BucketTree {
             max_d: f32::INFINITY,
             max_pos: 0,
         });
+        let mut scratch: Vec<[f32; 4]> = Vec::with_capacity(n);
         let mut stack = vec![(0_usize, 0_usize)];
         while let Some((id, depth)) = stack.pop() {
-            let (a, b) = (nodes[id].start as usize, nodes[id].end as usize);
-            let (lo, hi) = bounds(s, &perm[a..b]);
-            nodes[id].lo = lo;
-            nodes[id].hi = hi;
+            let Node {
+                lo, hi, start, end, ..
+            } = nodes[id];
+            let (a, b) = (start as usize, end as usize);
             let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
             let axis = if ext[0] >= ext[1] && ext[0] >= ext[2] {
                 0
@@ -326,47 +332,45 @@ impl BucketTree {
             };
             let split = if b - a > LEAF_SIZE && depth < MAX_DEPTH && ext[axis] > 0.0 {
                 let mid = lo[axis] + 0.5 * ext[axis];
-                let coord = [&s.xs, &s.ys, &s.zs][axis];
-                let m = partition(&mut perm[a..b], |j| coord[j as usize] < mid);
+                let m = stable_partition(&mut pts[a..b], &mut scratch, axis, mid);
                 (m > 0 && m < b - a).then_some(a + m)
             } else {
                 None
             };
-            match split {
-                Some(m) => {
-                    let l = nodes.len();
-                    nodes.push(Node {
-                        start: a as u32,
-                        end: m as u32,
-                        ..nodes[id]
-                    });
-                    nodes.push(Node {
-                        start: m as u32,
-                        end: b as u32,
-                        ..nodes[id]
-                    });
-                    nodes[id].left = l as u32;
-                    nodes[id].right = l as u32 + 1;
-                    stack.push((l, depth + 1));
-                    stack.push((l + 1, depth + 1));
-                }
-                None => {
-                    // A bucket keeps its points in input order, so the first maximum inside it is the one with
-                    // the lowest input index.
-                    perm[a..b].sort_unstable();
-                    nodes[id].max_pos = a as u32;
-                }
+            if let Some(m) = split {
+                let l = nodes.len();
+                let (llo, lhi) = bounds(&pts[a..m]);
+                let (rlo, rhi) = bounds(&pts[m..b]);
+                nodes.push(Node {
+                    lo: llo,
+                    hi: lhi,
+                    start: a as u32,
+                    end: m as u32,
+                    ..nodes[id]
+                });
+                nodes.push(Node {
+                    lo: rlo,
+                    hi: rhi,
+                    start: m as u32,
+                    end: b as u32,
+                    ..nodes[id]
+                });
+                nodes[id].left = l as u32;
+                nodes[id].right = l as u32 + 1;
+                stack.push((l, depth + 1));
+                stack.push((l + 1, depth + 1));
+            } else {
+                // The partition is stable, so a bucket holds its points in input order and the first
+                // maximum inside it is the one with the lowest input index.
+                nodes[id].max_pos = a as u32;
             }
         }
-        let xs = perm.iter().map(|&j| s.xs[j as usize]).collect();
-        let ys = perm.iter().map(|&j| s.ys[j as usize]).collect();
-        let zs = perm.iter().map(|&j| s.zs[j as usize]).collect();
         BucketTree {
-            xs,
-            ys,
-            zs,
+            xs: pts.iter().map(|p| p[0]).collect(),
+            ys: pts.iter().map(|p| p[1]).collect(),
+            zs: pts.iter().map(|p| p[2]).collect(),
             dist: vec![f32::INFINITY; n],
-            order: perm,
+            order: pts.iter().map(|p| p[3].to_bits()).collect(),
             nodes,
         }
     }
@@ -436,30 +440,71 @@ impl BucketTree {
     }
 }
 
-fn bounds(s: &Soa, idx: &[u32]) -> ([f32; 3], [f32; 3]) {
-    let mut lo = [f32::INFINITY; 3];
-    let mut hi = [f32::NEG_INFINITY; 3];
-    for &j in idx {
-        let j = j as usize;
-        let p = [s.xs[j], s.ys[j], s.zs[j]];
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a]);
-            hi[a] = hi[a].max(p[a]);
+fn bounds(pts: &[[f32; 4]]) -> ([f32; 3], [f32; 3]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{
+            __m128, _mm_loadu_ps, _mm_max_ps, _mm_min_ps, _mm_set1_ps, _mm_storeu_ps,
+        };
+        // SAFETY: SSE is part of the x86-64 baseline; the loads read exactly one [f32; 4] record each and
+        // the stores write into local 4-float arrays.
+        unsafe {
+            let mut lo: __m128 = _mm_set1_ps(f32::INFINITY);
+            let mut hi: __m128 = _mm_set1_ps(f32::NEG_INFINITY);
+            for p in pts {
+                let v = _mm_loadu_ps(p.as_ptr());
+                lo = _mm_min_ps(lo, v);
+                hi = _mm_max_ps(hi, v);
+            }
+            let (mut l, mut h) = ([0.0_f32; 4], [0.0_f32; 4]);
+            _mm_storeu_ps(l.as_mut_ptr(), lo);
+            _mm_storeu_ps(h.as_mut_ptr(), hi);
+            ([l[0], l[1], l[2]], [h[0], h[1], h[2]])
         }
     }
-    (lo, hi)
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        for p in pts {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+        (lo, hi)
+    }
 }
 
-/// Reorder `v` so that the elements satisfying `pred` come first; returns their count.
-fn partition(v: &mut [u32], pred: impl Fn(u32) -> bool) -> usize {
-    let mut m = 0;
-    for i in 0..v.len() {
-        if pred(v[i]) {
-            v.swap(i, m);
-            m += 1;
+/// Stable partition: the points with coordinate `axis` below `mid` first, each side keeping its order
+/// (so every bucket ends up in input order). Branch-free: each point is written to both sides' cursors and
+/// only one advances. Returns the count below `mid`.
+fn stable_partition(
+    v: &mut [[f32; 4]],
+    scratch: &mut Vec<[f32; 4]>,
+    axis: usize,
+    mid: f32,
+) -> usize {
+    let n = v.len();
+    scratch.clear();
+    scratch.resize(n + 1, [0.0; 4]);
+    let mut l = 0usize;
+    let mut r = 0usize;
+    for i in 0..n {
+        // SAFETY: l <= i < n and r <= i < n + 1 = scratch.len() at every step (each of l and r advances at
+        // most once per iteration), so every index is in bounds.
+        unsafe {
+            let p = *v.get_unchecked(i);
+            let below = *p.get_unchecked(axis) < mid;
+            // Left side is compacted in place, the right side goes to the scratch buffer.
+            *v.get_unchecked_mut(l) = p;
+            *scratch.get_unchecked_mut(r) = p;
+            l += usize::from(below);
+            r += usize::from(!below);
         }
     }
-    m
+    v[l..].copy_from_slice(&scratch[..r]);
+    l
 }
 
 #[cfg(test)]

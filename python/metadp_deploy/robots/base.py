@@ -70,7 +70,8 @@ class RobotState:
         timestamp: host ``time.monotonic()`` when the frame was received, seconds.
         q: ``(dof,)`` joint positions, rad.
         qd: ``(dof,)`` joint velocities, rad/s.
-        tcp_pose: ``(7,)`` TCP pose in the base frame, ``[x, y, z, qx, qy, qz, qw]`` (m, unit quaternion xyzw).
+        tcp_pose: ``(7,)`` TCP pose in the base frame, ``[x, y, z, qx, qy, qz, qw]``
+            (metres, unit quaternion xyzw).
         gripper: the gripper state.
         controller_time: the controller's own clock, seconds (``nan`` if it has none).
         protective_stop: the controller holds the arm in a protective/safeguard stop.

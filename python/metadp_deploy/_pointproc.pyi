@@ -1,0 +1,89 @@
+"""Type stub of the native module ``metadp_deploy._pointproc`` (Rust, pyo3).
+
+Use the typed facade :mod:`metadp_deploy.pointcloud`, which checks dtypes and layouts and documents the
+conventions; these functions expect C-contiguous arrays of exactly the dtypes below and raise
+``ValueError`` / ``TypeError`` otherwise.
+"""
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "__version__",
+    "crop_box",
+    "depth_to_points_compact",
+    "depth_to_points_organized",
+    "farthest_point_sampling",
+    "farthest_point_sampling_batched",
+    "fps_kernel",
+    "get_num_threads",
+    "merge_frames",
+    "set_num_threads",
+    "voxel_downsample",
+]
+
+__version__: str
+
+_Box = tuple[NDArray[np.float32], NDArray[np.float32]] | None
+
+def depth_to_points_organized(
+    depth: NDArray[np.uint16] | NDArray[np.float32],
+    k: NDArray[np.float64],
+    t_world_cam: NDArray[np.float64],
+    depth_scale: float,
+    min_depth: float,
+    max_depth: float,
+    bbox: _Box = None,
+) -> NDArray[np.float32]:
+    """(H, W, 3) float32 world map, NaN where the depth is invalid or the point is outside ``bbox``."""
+
+def depth_to_points_compact(
+    depth: NDArray[np.uint16] | NDArray[np.float32],
+    k: NDArray[np.float64],
+    t_world_cam: NDArray[np.float64],
+    depth_scale: float,
+    min_depth: float,
+    max_depth: float,
+    bbox: _Box = None,
+) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
+    """(N, 3) float32 kept points and their (N,) flat pixel indices ``v * W + u``."""
+
+def merge_frames(
+    depths: list[NDArray[np.uint16] | NDArray[np.float32]],
+    ks: list[NDArray[np.float64]],
+    ts: list[NDArray[np.float64]],
+    depth_scales: list[float],
+    min_depth: float,
+    max_depth: float,
+    bbox: _Box = None,
+) -> tuple[NDArray[np.float32], NDArray[np.int64], NDArray[np.int32]]:
+    """(N, 3) points of all frames, (N,) pixel indices, (N,) frame indices; frame order, then pixel order."""
+
+def crop_box(
+    points: NDArray[np.float32], lo: NDArray[np.float32], hi: NDArray[np.float32]
+) -> NDArray[np.bool_]:
+    """(N,) mask of the (N, 3) points inside ``lo <= p <= hi``."""
+
+def farthest_point_sampling(
+    points: NDArray[np.float32], k: int, start: int, bucket: bool, skip_nonfinite: bool
+) -> NDArray[np.int64]:
+    """(k,) exact FPS indices from ``start`` (bucket or vanilla method; identical results)."""
+
+def farthest_point_sampling_batched(
+    points: NDArray[np.float32], k: int, start: int, bucket: bool
+) -> NDArray[np.int64]:
+    """(B, k) exact FPS indices of each (N, 3) cloud of the (B, N, 3) batch."""
+
+def voxel_downsample(
+    points: NDArray[np.float32], voxel_size: float, origin: NDArray[np.float32] | None = None
+) -> NDArray[np.float32]:
+    """(M, 3) centroids of the occupied voxels, ordered by voxel index."""
+
+def set_num_threads(n: int) -> None:
+    """Resize the private thread pool (0: one thread per core)."""
+
+def get_num_threads() -> int:
+    """Size of the private thread pool."""
+
+def fps_kernel() -> str:
+    """The FPS kernel chosen for this CPU: ``"avx512"``, ``"avx2"`` or ``"baseline"``."""
