@@ -101,7 +101,8 @@ def bench_fps(rows: list[list[str]], quick: bool) -> None:
         t_b = median_ms(lambda pts=pts, k=k: pc.farthest_point_sampling(pts, k, 0), rep)
         t_v = median_ms(lambda pts=pts, k=k: pc.farthest_point_sampling(pts, k, 0, method="vanilla"), rep)
         fs = {
-            h: median_ms(lambda h=h: fpsample.bucket_fps_kdline_sampling(pts, k, h), rep) for h in (5, 7, 9)
+            h: median_ms(lambda h=h, p=pts, k=k: fpsample.bucket_fps_kdline_sampling(p, k, h), rep)
+            for h in (5, 7, 9)
         }
         h_best = min(fs, key=lambda h: fs[h])
         rows.append(
