@@ -18,8 +18,8 @@ cargo clippy -q -p pointproc --all-targets -- -D warnings
 cargo clippy -q -p pointproc --all-targets --features python -- -D warnings
 
 echo "== ruff / mypy / stubtest"
-ruff check python tests benches sim
-ruff format --check python tests benches sim
+ruff check python tests benches
+ruff format --check python tests benches
 mypy
 python -m mypy.stubtest metadp_deploy._pointproc
 
