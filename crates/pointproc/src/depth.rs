@@ -263,8 +263,7 @@ macro_rules! dispatch {
     };
 }
 
-dispatch!(count_rows, count_rows_generic, (frame: &DepthFrame<'_>, rays: &Rays, filter: &Filter, rows: Rows) -> usize);
-dispatch!(write_rows, write_rows_generic, (frame: &DepthFrame<'_>, rays: &Rays, filter: &Filter, rows: Rows, points: &mut [f32], pixels: &mut [i64]) -> ());
+dispatch!(mask_rows, mask_rows_generic, (frame: &DepthFrame<'_>, rays: &Rays, filter: &Filter, rows: Rows) -> (Vec<u64>, usize));
 dispatch!(organized_rows, organized_rows_generic, (frame: &DepthFrame<'_>, rays: &Rays, filter: &Filter, first_row: usize, chunk: &mut [f32]) -> ());
 
 #[inline(always)]
@@ -306,55 +305,103 @@ fn rows_per_chunk(h: usize, w: usize) -> usize {
     (16_384 / w.max(1)).clamp(1, h.max(1))
 }
 
-/// Number of kept points in a chunk of rows (first pass: compute, count, store nothing).
+/// Keep flags of row `v` (valid depth, inside the box), one byte per pixel; `z` receives the depths.
 #[inline(always)]
-fn count_rows_generic(
+fn row_keep(
     frame: &DepthFrame<'_>,
     rays: &Rays,
+    v: usize,
     filter: &Filter,
-    rows: std::ops::Range<usize>,
-) -> usize {
-    let w = frame.width;
-    let mut z = vec![0.0_f32; w];
-    let mut row = vec![0.0_f32; 3 * w];
-    let mut n = 0usize;
-    for v in rows {
-        row_world(frame, rays, v, filter, &mut z, &mut row);
-        n += row.chunks_exact(3).filter(|p| !p[0].is_nan()).count();
+    z: &mut [f32],
+    keep: &mut [u8],
+) {
+    row_depth(frame, v, filter, z);
+    match filter.bbox {
+        None => {
+            for (k, &zi) in keep.iter_mut().zip(z.iter()) {
+                *k = u8::from(!zi.is_nan());
+            }
+        }
+        Some(b) => {
+            let (bx, by, bz) = (rays.bx[v], rays.by[v], rays.bz[v]);
+            let [tx, ty, tz] = rays.t;
+            let iter = keep
+                .iter_mut()
+                .zip(z.iter())
+                .zip(rays.ax.iter().zip(rays.ay.iter()).zip(rays.az.iter()));
+            for ((k, &zi), ((&axu, &ayu), &azu)) in iter {
+                let x = (axu + bx) * zi + tx;
+                let y = (ayu + by) * zi + ty;
+                let zz = (azu + bz) * zi + tz;
+                *k = u8::from(b.contains(x, y, zz));
+            }
+        }
     }
-    n
 }
 
-/// Second pass: recompute the chunk and write its kept points into its exact slice of the output.
+/// First pass over a chunk of rows: a bit mask of the kept pixels (`ceil(W/64)` words per row) and
+/// their count. Vectorised; no coordinates are stored.
 #[inline(always)]
-fn write_rows_generic(
+fn mask_rows_generic(
     frame: &DepthFrame<'_>,
     rays: &Rays,
     filter: &Filter,
-    rows: std::ops::Range<usize>,
+    rows: Rows,
+) -> (Vec<u64>, usize) {
+    let w = frame.width;
+    let words = w.div_ceil(64);
+    let mut masks = vec![0_u64; words * rows.len()];
+    let mut z = vec![0.0_f32; w];
+    let mut keep = vec![0_u8; words * 64];
+    let mut count = 0usize;
+    for (r, v) in rows.enumerate() {
+        row_keep(frame, rays, v, filter, &mut z, &mut keep[..w]);
+        for (j, chunk) in keep.chunks_exact(64).enumerate() {
+            let mut word = 0_u64;
+            for (i, &k) in chunk.iter().enumerate() {
+                word |= u64::from(k) << i;
+            }
+            masks[r * words + j] = word;
+            count += word.count_ones() as usize;
+        }
+    }
+    (masks, count)
+}
+
+/// Second pass: the world point of every kept pixel, by the same arithmetic as the first pass and the
+/// organized map, written into the chunk's exact slice of the output. Cost proportional to kept points.
+fn write_rows(
+    frame: &DepthFrame<'_>,
+    rays: &Rays,
+    rows: Rows,
+    masks: &[u64],
     points: &mut [f32],
     pixels: &mut [i64],
 ) {
     let w = frame.width;
-    let mut z = vec![0.0_f32; w];
-    let mut row = vec![0.0_f32; 3 * w];
-    // Branch-free compaction into a per-row staging buffer (one slot of slack), then one copy of the
-    // kept prefix: a kept/dropped pattern that is hard to predict costs no branch mispredictions.
-    let mut stage_p = vec![0.0_f32; 3 * w + 3];
-    let mut stage_i = vec![0_i64; w + 1];
+    let words = w.div_ceil(64);
+    let [tx, ty, tz] = rays.t;
+    let scale = frame.depth_scale as f32;
     let mut n = 0usize;
-    for v in rows {
-        row_world(frame, rays, v, filter, &mut z, &mut row);
-        let base = (v * w) as i64;
-        let mut m = 0usize;
-        for (u, p) in row.chunks_exact(3).enumerate() {
-            stage_p[3 * m..3 * m + 3].copy_from_slice(p);
-            stage_i[m] = base + u as i64;
-            m += usize::from(!p[0].is_nan());
+    for (r, v) in rows.enumerate() {
+        let (bx, by, bz) = (rays.bx[v], rays.by[v], rays.bz[v]);
+        for j in 0..words {
+            let mut word = masks[r * words + j];
+            while word != 0 {
+                let u = j * 64 + word.trailing_zeros() as usize;
+                word &= word - 1;
+                let zi = match frame.depth {
+                    DepthImage::U16(d) => f32::from(d[v * w + u]) * scale,
+                    DepthImage::F32(d) => d[v * w + u],
+                };
+                let p = &mut points[3 * n..3 * n + 3];
+                p[0] = (rays.ax[u] + bx) * zi + tx;
+                p[1] = (rays.ay[u] + by) * zi + ty;
+                p[2] = (rays.az[u] + bz) * zi + tz;
+                pixels[n] = (v * w + u) as i64;
+                n += 1;
+            }
         }
-        points[3 * n..3 * (n + m)].copy_from_slice(&stage_p[..3 * m]);
-        pixels[n..n + m].copy_from_slice(&stage_i[..m]);
-        n += m;
     }
 }
 
@@ -383,11 +430,11 @@ pub fn compact(frames: &[DepthFrame<'_>], filter: &Filter) -> Compact {
         }
     }
     pool::install(|| {
-        let counts: Vec<usize> = tasks
+        let masks: Vec<(Vec<u64>, usize)> = tasks
             .par_iter()
-            .map(|(i, rows)| count_rows(&frames[*i], &rays[*i], filter, rows.clone()))
+            .map(|(i, rows)| mask_rows(&frames[*i], &rays[*i], filter, rows.clone()))
             .collect();
-        let total: usize = counts.iter().sum();
+        let total: usize = masks.iter().map(|m| m.1).sum();
         let mut out = Compact {
             points: vec![0.0; 3 * total],
             pixels: vec![0; total],
@@ -397,19 +444,21 @@ pub fn compact(frames: &[DepthFrame<'_>], filter: &Filter) -> Compact {
         let mut i_rest: &mut [i64] = &mut out.pixels;
         let mut c_rest: &mut [i32] = &mut out.cameras;
         let mut jobs = Vec::with_capacity(tasks.len());
-        for (&count, (cam, rows)) in counts.iter().zip(&tasks) {
+        for ((mask, count), (cam, rows)) in masks.iter().zip(&tasks) {
+            let count = *count;
             let (p, pr) = std::mem::take(&mut p_rest).split_at_mut(3 * count);
             let (ix, ir) = std::mem::take(&mut i_rest).split_at_mut(count);
             let (c, cr) = std::mem::take(&mut c_rest).split_at_mut(count);
             p_rest = pr;
             i_rest = ir;
             c_rest = cr;
-            jobs.push((*cam, rows.clone(), p, ix, c));
+            jobs.push((*cam, rows.clone(), mask, p, ix, c));
         }
-        jobs.into_par_iter().for_each(|(cam, rows, p, ix, c)| {
-            write_rows(&frames[cam], &rays[cam], filter, rows, p, ix);
-            c.fill(cam as i32);
-        });
+        jobs.into_par_iter()
+            .for_each(|(cam, rows, mask, p, ix, c)| {
+                write_rows(&frames[cam], &rays[cam], rows, mask, p, ix);
+                c.fill(cam as i32);
+            });
         out
     })
 }

@@ -295,6 +295,83 @@ struct BucketTree {
     nodes: Vec<Node>,
 }
 
+/// Subtrees larger than this are built on two threads (`rayon::join`).
+const PARALLEL_BUILD: usize = 32_768;
+
+/// Build the subtree over `pts` (whose first element sits at `offset` in the whole array) with the
+/// given bounds. Node indices in the result are relative to its own root (index 0).
+fn build_subtree(
+    pts: &mut [[f32; 4]],
+    scratch: &mut [[f32; 4]],
+    offset: usize,
+    lo: [f32; 3],
+    hi: [f32; 3],
+    depth: usize,
+) -> Vec<Node> {
+    let n = pts.len();
+    let leaf = Node {
+        lo,
+        hi,
+        start: offset as u32,
+        end: (offset + n) as u32,
+        left: 0,
+        right: 0,
+        max_d: f32::INFINITY,
+        // The partition is stable, so a bucket holds its points in input order and the first maximum
+        // inside it is the one with the lowest input index.
+        max_pos: offset as u32,
+    };
+    let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    let axis = if ext[0] >= ext[1] && ext[0] >= ext[2] {
+        0
+    } else if ext[1] >= ext[2] {
+        1
+    } else {
+        2
+    };
+    if n <= LEAF_SIZE || depth >= MAX_DEPTH || ext[axis] <= 0.0 {
+        return vec![leaf];
+    }
+    let mid = lo[axis] + 0.5 * ext[axis];
+    let m = stable_partition(pts, scratch, axis, mid);
+    if m == 0 || m == n {
+        return vec![leaf];
+    }
+    let (pl, pr) = pts.split_at_mut(m);
+    let (sl, sr) = scratch.split_at_mut(m);
+    let mut go_left = move || {
+        let (l, h) = bounds(pl);
+        build_subtree(pl, sl, offset, l, h, depth + 1)
+    };
+    let mut go_right = move || {
+        let (l, h) = bounds(pr);
+        build_subtree(pr, sr, offset + m, l, h, depth + 1)
+    };
+    let (left, right) = if n > PARALLEL_BUILD {
+        rayon::join(go_left, go_right)
+    } else {
+        (go_left(), go_right())
+    };
+    // Concatenate: root, left subtree (from index 1), right subtree, shifting child indices.
+    let mut nodes = Vec::with_capacity(1 + left.len() + right.len());
+    nodes.push(Node {
+        left: 1,
+        right: 1 + left.len() as u32,
+        ..leaf
+    });
+    for (shift, part) in [(1_u32, left), (0, right)] {
+        let shift = if shift == 1 { 1 } else { nodes.len() as u32 };
+        nodes.extend(part.into_iter().map(|mut nd| {
+            if nd.left != 0 {
+                nd.left += shift;
+                nd.right += shift;
+            }
+            nd
+        }));
+    }
+    nodes
+}
+
 impl BucketTree {
     fn build(s: &Soa) -> Self {
         let n = s.xs.len();
@@ -303,68 +380,9 @@ impl BucketTree {
         let mut pts: Vec<[f32; 4]> = (0..n)
             .map(|j| [s.xs[j], s.ys[j], s.zs[j], f32::from_bits(j as u32)])
             .collect();
-        let mut nodes = Vec::with_capacity(2 * n / LEAF_SIZE + 2);
+        let mut scratch = vec![[0.0_f32; 4]; n];
         let (lo, hi) = bounds(&pts);
-        nodes.push(Node {
-            lo,
-            hi,
-            start: 0,
-            end: n as u32,
-            left: 0,
-            right: 0,
-            max_d: f32::INFINITY,
-            max_pos: 0,
-        });
-        let mut scratch: Vec<[f32; 4]> = Vec::with_capacity(n);
-        let mut stack = vec![(0_usize, 0_usize)];
-        while let Some((id, depth)) = stack.pop() {
-            let Node {
-                lo, hi, start, end, ..
-            } = nodes[id];
-            let (a, b) = (start as usize, end as usize);
-            let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-            let axis = if ext[0] >= ext[1] && ext[0] >= ext[2] {
-                0
-            } else if ext[1] >= ext[2] {
-                1
-            } else {
-                2
-            };
-            let split = if b - a > LEAF_SIZE && depth < MAX_DEPTH && ext[axis] > 0.0 {
-                let mid = lo[axis] + 0.5 * ext[axis];
-                let m = stable_partition(&mut pts[a..b], &mut scratch, axis, mid);
-                (m > 0 && m < b - a).then_some(a + m)
-            } else {
-                None
-            };
-            if let Some(m) = split {
-                let l = nodes.len();
-                let (llo, lhi) = bounds(&pts[a..m]);
-                let (rlo, rhi) = bounds(&pts[m..b]);
-                nodes.push(Node {
-                    lo: llo,
-                    hi: lhi,
-                    start: a as u32,
-                    end: m as u32,
-                    ..nodes[id]
-                });
-                nodes.push(Node {
-                    lo: rlo,
-                    hi: rhi,
-                    start: m as u32,
-                    end: b as u32,
-                    ..nodes[id]
-                });
-                nodes[id].left = l as u32;
-                nodes[id].right = l as u32 + 1;
-                stack.push((l, depth + 1));
-                stack.push((l + 1, depth + 1));
-            } else {
-                // The partition is stable, so a bucket holds its points in input order and the first
-                // maximum inside it is the one with the lowest input index.
-                nodes[id].max_pos = a as u32;
-            }
-        }
+        let nodes = pool::install(|| build_subtree(&mut pts, &mut scratch, 0, lo, hi, 0));
         BucketTree {
             xs: pts.iter().map(|p| p[0]).collect(),
             ys: pts.iter().map(|p| p[1]).collect(),
@@ -479,19 +497,13 @@ fn bounds(pts: &[[f32; 4]]) -> ([f32; 3], [f32; 3]) {
 /// Stable partition: the points with coordinate `axis` below `mid` first, each side keeping its order
 /// (so every bucket ends up in input order). Branch-free: each point is written to both sides' cursors and
 /// only one advances. Returns the count below `mid`.
-fn stable_partition(
-    v: &mut [[f32; 4]],
-    scratch: &mut Vec<[f32; 4]>,
-    axis: usize,
-    mid: f32,
-) -> usize {
+fn stable_partition(v: &mut [[f32; 4]], scratch: &mut [[f32; 4]], axis: usize, mid: f32) -> usize {
     let n = v.len();
-    scratch.clear();
-    scratch.resize(n + 1, [0.0; 4]);
+    assert!(scratch.len() >= n, "scratch buffer too small");
     let mut l = 0usize;
     let mut r = 0usize;
     for i in 0..n {
-        // SAFETY: l <= i < n and r <= i < n + 1 = scratch.len() at every step (each of l and r advances at
+        // SAFETY: l <= i < n and r <= i < n <= scratch.len() at every step (each of l and r advances at
         // most once per iteration), so every index is in bounds.
         unsafe {
             let p = *v.get_unchecked(i);
