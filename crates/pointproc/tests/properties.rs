@@ -49,7 +49,7 @@ proptest! {
         hi in prop::array::uniform3(any::<f32>()),
         range in (any::<f64>(), any::<f64>()),
     ) {
-        let h = if w == 0 { 0 } else { d.len() / w };
+        let h = d.len().checked_div(w).unwrap_or(0);
         let Ok(intr) = Intrinsics::from_matrix(&k) else { return Ok(()) };
         let Ok(pose) = Pose::from_matrix(&t) else { return Ok(()) };
         let Ok(frame) = DepthFrame::new(DepthImage::U16(&d[..w * h]), w, h, intr, pose, 0.001) else { return Ok(()) };
