@@ -164,6 +164,35 @@ def bench_pipeline(rows: list[list[str]], quick: bool) -> None:
     )
 
 
+def bench_isa(rows: list[list[str]], quick: bool) -> None:
+    """The same kernels capped at each instruction-set level (what a CPU without AVX-512 would run)."""
+    pts = ref.scene_cloud(100_000, seed=1)
+    depth, k, t = scene_depth(480, 640)
+    box = (np.array([-0.6, -0.6, -0.01]), np.array([0.6, 0.0, 0.3]))
+    rep = 3 if quick else 7
+    try:
+        for level in ("baseline", "avx2", "avx512"):
+            _pointproc.set_max_kernel(level)
+            if _pointproc.fps_kernel() != level:
+                continue  # not supported on this CPU
+            t_b = median_ms(lambda: pc.farthest_point_sampling(pts, 4096), rep)
+            t_v = median_ms(lambda: pc.farthest_point_sampling(pts, 4096, method="vanilla"), rep)
+            t_d = median_ms(lambda: pc.depth_to_points(depth, k, t, box=box), 5 * rep)
+            rows.append(
+                [
+                    f"kernel {level}: FPS 100k → 4096 / depth VGA crop",
+                    f"{t_b:.2f}",
+                    f"{t_v:.1f}",
+                    "–",
+                    "–",
+                    f"depth {t_d:.3f} ms",
+                    "–",
+                ]
+            )
+    finally:
+        _pointproc.set_max_kernel("avx512")
+
+
 def machine() -> str:
     cpu = platform.processor() or platform.machine()
     try:
@@ -194,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     bench_fps(rows, args.quick)
     bench_depth(rows, args.quick)
     bench_pipeline(rows, args.quick)
+    bench_isa(rows, args.quick)
     cols = ["case", "pointproc", "pointproc (alt)", "numpy", "fpsample kdline", "× numpy", "× fpsample"]
     lines = [f"Machine: {header}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]

@@ -18,6 +18,7 @@ __all__ = [
     "fps_kernel",
     "get_num_threads",
     "merge_frames",
+    "set_max_kernel",
     "set_num_threads",
     "voxel_downsample",
 ]
@@ -86,4 +87,7 @@ def get_num_threads() -> int:
     """Size of the private thread pool."""
 
 def fps_kernel() -> str:
-    """The FPS kernel chosen for this CPU: ``"avx512"``, ``"avx2"`` or ``"baseline"``."""
+    """The kernel level in use: ``"avx512"``, ``"avx2"`` or ``"baseline"``."""
+
+def set_max_kernel(name: str) -> None:
+    """Cap the kernel level (``"baseline"``, ``"avx2"``, ``"avx512"``) for benchmarks and tests."""

@@ -145,3 +145,29 @@ def test_voxel_never_crashes(pts: np.ndarray, voxel: float) -> None:
     except ValueError:
         return
     assert out.ndim == 2 and out.shape[1] == 3
+
+
+def test_every_kernel_level_gives_identical_results(rng: np.random.Generator) -> None:
+    pts = rng.random((30_000, 3), dtype=np.float32)
+    depth = rng.integers(0, 3000, (96, 128)).astype(np.uint16)
+    k = np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
+    box = (np.array([-1.0, -1.0, 0.5]), np.array([1.0, 0.5, 2.5]))
+    results = []
+    try:
+        for level in ("baseline", "avx2", "avx512"):
+            _pointproc.set_max_kernel(level)
+            results.append(
+                (
+                    pc.farthest_point_sampling(pts, 500),
+                    pc.depth_to_points(depth, k, np.eye(4), box=box).points,
+                    pc.depth_to_points(depth, k, np.eye(4), box=box, organized=True),
+                )
+            )
+    finally:
+        _pointproc.set_max_kernel("avx512")
+    for fps_i, compact, organized in results[1:]:
+        np.testing.assert_array_equal(fps_i, results[0][0])
+        np.testing.assert_array_equal(compact, results[0][1])
+        np.testing.assert_array_equal(organized, results[0][2])
+    with pytest.raises(ValueError, match="kernel"):
+        _pointproc.set_max_kernel("sse9")

@@ -235,36 +235,21 @@ fn row_world(
 
 type Rows = std::ops::Range<usize>;
 
-/// Per-ISA copies of the row kernels (AVX-512 / AVX2 / baseline), chosen at run time, so that one
-/// portable wheel vectorises on every x86-64 CPU.
-macro_rules! dispatch {
-    ($name:ident, $generic:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
-        fn $name($($arg: $ty),*) -> $ret {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2")]
-                fn avx512($($arg: $ty),*) -> $ret { $generic($($arg),*) }
-                #[target_feature(enable = "avx2")]
-                fn avx2($($arg: $ty),*) -> $ret { $generic($($arg),*) }
-                if std::arch::is_x86_feature_detected!("avx512f")
-                    && std::arch::is_x86_feature_detected!("avx512bw")
-                    && std::arch::is_x86_feature_detected!("avx512vl")
-                {
-                    // SAFETY: the CPU supports the features `avx512` is compiled for (checked above).
-                    return unsafe { avx512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: as above, for AVX2.
-                    return unsafe { avx2($($arg),*) };
-                }
-            }
-            $generic($($arg),*)
-        }
-    };
-}
-
-dispatch!(mask_rows, mask_rows_generic, (frame: &DepthFrame<'_>, rays: &Rays, filter: &Filter, rows: Rows) -> (Vec<u64>, usize));
-dispatch!(organized_rows, organized_rows_generic, (frame: &DepthFrame<'_>, rays: &Rays, filter: &Filter, first_row: usize, chunk: &mut [f32]) -> ());
+// Per-ISA copies of the row kernels (AVX-512 / AVX2 / baseline), chosen at run time, so that one
+// portable wheel vectorises on every x86-64 CPU.
+crate::isa::multiversion!(fn mask_rows = mask_rows_generic(
+    frame: &DepthFrame<'_>,
+    rays: &Rays,
+    filter: &Filter,
+    rows: Rows,
+) -> (Vec<u64>, usize));
+crate::isa::multiversion!(fn organized_rows = organized_rows_generic(
+    frame: &DepthFrame<'_>,
+    rays: &Rays,
+    filter: &Filter,
+    first_row: usize,
+    chunk: &mut [f32],
+) -> ());
 
 #[inline(always)]
 fn organized_rows_generic(

@@ -16,7 +16,8 @@
 //!   result is identical to the vanilla path, while late samples touch only a few buckets.
 //!
 //! The hot loops are compiled for AVX-512, AVX2 and baseline x86-64 and the best one is picked at run
-//! time, so a wheel built on any machine runs at full speed on machines with and without AVX-512.
+//! time (see [`crate::isa`]), so a wheel built on any machine runs at full speed on machines with and
+//! without AVX-512.
 
 use rayon::prelude::*;
 
@@ -160,18 +161,32 @@ pub fn farthest_point_sampling_batched(
 
 /// Update `dist` with the squared distance to `p` and return the largest new value's bits (an `f32`
 /// ≥ 0 orders like its bit pattern, which lets the maximum vectorise as an integer max).
+///
+/// `BITS_MIN` picks how the new minimum is formed: a float select (best for baseline SSE2 and AVX-512) or
+/// an integer minimum on the bit patterns (equal, since both values are ≥ +0.0 and never NaN). With AVX2
+/// the float select lets LLVM turn the store into a masked store (`vmaskmovps`), several times slower on
+/// some CPUs, which the integer form avoids.
 #[inline(always)]
-fn update_max_generic(xs: &[f32], ys: &[f32], zs: &[f32], dist: &mut [f32], p: [f32; 3]) -> u32 {
+fn update_max_generic<const BITS_MIN: bool>(
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    dist: &mut [f32],
+    p: [f32; 3],
+) -> u32 {
     let mut m = 0_u32;
     for (((&x, &y), &z), d) in xs.iter().zip(ys).zip(zs).zip(dist.iter_mut()) {
         let dx = x - p[0];
         let dy = y - p[1];
         let dz = z - p[2];
         let nd = (dx * dx + dy * dy) + dz * dz;
-        let cur = *d;
-        let v = if nd < cur { nd } else { cur };
-        *d = v;
-        let bits = v.to_bits();
+        let bits = if BITS_MIN {
+            nd.to_bits().min(d.to_bits())
+        } else {
+            let cur = *d;
+            (if nd < cur { nd } else { cur }).to_bits()
+        };
+        *d = f32::from_bits(bits);
         m = if bits > m { bits } else { m };
     }
     m
@@ -180,51 +195,33 @@ fn update_max_generic(xs: &[f32], ys: &[f32], zs: &[f32], dist: &mut [f32], p: [
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2")]
 fn update_max_avx512(xs: &[f32], ys: &[f32], zs: &[f32], dist: &mut [f32], p: [f32; 3]) -> u32 {
-    update_max_generic(xs, ys, zs, dist, p)
+    update_max_generic::<false>(xs, ys, zs, dist, p)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 fn update_max_avx2(xs: &[f32], ys: &[f32], zs: &[f32], dist: &mut [f32], p: [f32; 3]) -> u32 {
-    update_max_generic(xs, ys, zs, dist, p)
+    update_max_generic::<true>(xs, ys, zs, dist, p)
 }
 
-/// The best kernel this CPU supports (detected once; `std` caches the CPUID result).
+/// The kernel for the current [`crate::isa::Level`].
 #[inline]
 fn update_max(xs: &[f32], ys: &[f32], zs: &[f32], dist: &mut [f32], p: [f32; 3]) -> u32 {
     #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-            && std::arch::is_x86_feature_detected!("avx512vl")
-        {
-            // SAFETY: the CPU supports every feature the function is compiled for (checked above).
-            return unsafe { update_max_avx512(xs, ys, zs, dist, p) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: as above, for AVX2.
-            return unsafe { update_max_avx2(xs, ys, zs, dist, p) };
-        }
+    match crate::isa::current() {
+        // SAFETY: `current()` never exceeds what the CPU supports.
+        crate::isa::Level::Avx512 => return unsafe { update_max_avx512(xs, ys, zs, dist, p) },
+        // SAFETY: as above.
+        crate::isa::Level::Avx2 => return unsafe { update_max_avx2(xs, ys, zs, dist, p) },
+        crate::isa::Level::Baseline => {}
     }
-    update_max_generic(xs, ys, zs, dist, p)
+    update_max_generic::<false>(xs, ys, zs, dist, p)
 }
 
-/// Name of the kernel [`update_max`] uses on this CPU (for benchmarks and bug reports).
+/// Name of the kernel level in use (for benchmarks and bug reports).
 #[must_use]
 pub fn kernel_name() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx512bw")
-            && std::arch::is_x86_feature_detected!("avx512vl")
-        {
-            return "avx512";
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            return "avx2";
-        }
-    }
-    "baseline"
+    crate::isa::current().name()
 }
 
 fn first_with_bits(dist: &[f32], bits: u32) -> usize {

@@ -7,6 +7,7 @@ pub mod depth;
 pub mod error;
 pub mod fps;
 pub mod geometry;
+pub mod isa;
 pub mod pool;
 pub mod voxel;
 

@@ -296,10 +296,22 @@ fn get_num_threads() -> usize {
     pool::num_threads()
 }
 
-/// Name of the FPS kernel selected for this CPU: "avx512", "avx2" or "baseline".
+/// Name of the kernel level in use: "avx512", "avx2" or "baseline".
 #[pyfunction]
 fn fps_kernel() -> &'static str {
     fps::kernel_name()
+}
+
+/// Cap the kernel level ("baseline", "avx2", "avx512"); the best supported one up to the cap is used.
+#[pyfunction]
+fn set_max_kernel(name: &str) -> PyResult<()> {
+    let level = crate::isa::Level::from_name(name).ok_or_else(|| {
+        value_err(format!(
+            "kernel: expected 'baseline', 'avx2' or 'avx512', got {name:?}"
+        ))
+    })?;
+    crate::isa::set_max_level(level);
+    Ok(())
 }
 
 #[pymodule]
@@ -314,6 +326,7 @@ fn _pointproc(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(get_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(fps_kernel, m)?)?;
+    m.add_function(wrap_pyfunction!(set_max_kernel, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
