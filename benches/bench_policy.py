@@ -1,0 +1,219 @@
+"""Benchmark of the MetaDP policy: inference latency per keypose, the speed-up of the cached head over
+straightforward implementations at identical outputs, peak memory and training steps/s.
+
+Three implementations of the same network and chain are timed side by side on the same observation, seed
+and weights:
+
+- ``cached`` (ours): the scene is encoded once; per step only the head runs, with the scene/language keys and
+  values, rotary codes, first self-attention keys/values and the meta FiLM part precomputed, and the last
+  branch layers computed for the keypose token only.
+- ``uncached``: the scene is encoded once (as 3D Diffuser Actor does), but the head recomputes everything.
+- ``naive``: no caching across steps at all: every step runs the full network (encoder and head).
+
+Usage::
+
+    python benches/bench_policy.py                      # paper + cpu-small, CPU
+    python benches/bench_policy.py --configs cpu-small --steps 100 --naive-steps 100
+    python benches/bench_policy.py --device cuda --json results.json
+
+Each configuration runs in its own process, so peak memory (max RSS on the CPU, ``max_memory_allocated`` on
+CUDA) is per configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from typing import Any
+
+CONFIGS = {
+    # the paper: width 120, 4 cameras at 256x256, frozen CLIP RN50 (random weights: no file is needed for timing)
+    "paper": {"preset": "paper", "cameras": ("left_shoulder", "right_shoulder", "wrist", "front"), "size": 256,
+              "train_batch": 2},
+    # the shipped CPU configuration
+    "cpu-small": {"preset": "cpu-small", "cameras": ("front",), "size": 128, "train_batch": 8},
+}
+
+
+def _inputs(cfg: Any, device: str) -> tuple[Any, ...]:
+    import torch
+
+    from metadp_deploy.policy.language import InstructionBank
+    from metadp_deploy.policy.synthetic import SyntheticKeyposeDataset, collate
+    from metadp_deploy.policy.batch import prepare_batch
+
+    ds = SyntheticKeyposeDataset(1, image_size=cfg.image_size, camera_names=cfg.camera_names)
+    bank = InstructionBank(dataclasses.replace(cfg.language, kind="hash"))
+    pb = prepare_batch(collate([ds[1]]), cfg, bank, device)
+    lang = torch.randn(1, 12, cfg.language.dim, device=device)  # stands for the cached instruction embedding
+    mask = torch.ones(1, 12, dtype=torch.bool, device=device)
+    return pb.rgb, pb.pcd, lang, mask, pb.ee_pos, pb.meta
+
+
+def _sync(device: str) -> None:
+    import torch
+
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _time_chain(model: Any, diffusion: Any, args: tuple[Any, ...], mode: str, sampler: str, steps: int,
+                device: str, repeat: int) -> tuple[float, Any]:
+    import torch
+
+    best = float("inf")
+    out = None
+    for _ in range(repeat):
+        gen = torch.Generator().manual_seed(0)
+        _sync(device)
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            ctx = None if mode == "naive" else model.encode(*args[:5])
+            res = diffusion.sample(model, ctx, args[5], generator=gen, sampler=sampler, steps=steps, mode=mode,
+                                   encode_args=args[:5])
+        _sync(device)
+        best = min(best, time.perf_counter() - t0)
+        out = torch.cat([res.pos, res.rot6d, res.open_logit[:, None]], dim=1)
+    return best, out
+
+
+def run_one(name: str, opts: argparse.Namespace) -> dict[str, Any]:
+    import torch
+
+    from metadp_deploy.policy.config import BackboneConfig, preset
+    from metadp_deploy.policy.diffusion import Diffusion
+    from metadp_deploy.policy.model import MetaDPModel
+
+    spec = CONFIGS[name]
+    run = preset(spec["preset"])
+    model_cfg = dataclasses.replace(run.model, camera_names=spec["cameras"], image_size=(spec["size"], spec["size"]))
+    if model_cfg.backbone.kind == "clip_rn50":
+        model_cfg = dataclasses.replace(model_cfg, backbone=BackboneConfig(kind="clip_rn50", random_init=True))
+    device = opts.device
+    torch.manual_seed(0)
+    model = MetaDPModel(model_cfg).to(device).eval()
+    with torch.no_grad():  # non-zero control weights so every FiLM path does real work
+        model.control.time_film.weight.normal_(0, 0.02)
+        if model.control.meta_film is not None:
+            model.control.meta_film.weight.normal_(0, 0.02)
+    diffusion = Diffusion(model_cfg.diffusion)
+    args = _inputs(model_cfg, device)
+    result: dict[str, Any] = {"config": name, "device": device, "width": model_cfg.width,
+                              "cameras": len(model_cfg.camera_names), "image": spec["size"],
+                              "tokens": len(model_cfg.camera_names) * model_cfg.tokens_per_camera,
+                              "params_trainable": model.num_parameters(), "params_total": model.num_parameters(False)}
+    with torch.inference_mode():
+        model.encode(*args[:5])  # warm-up
+        _sync(device)
+        t0 = time.perf_counter()
+        for _ in range(opts.repeat):
+            model.encode(*args[:5])
+        _sync(device)
+        result["encode_s"] = (time.perf_counter() - t0) / opts.repeat
+    chains = [("ddpm", opts.steps), ("ddim", 10)]
+    for sampler, steps in chains:
+        t_c, out_c = _time_chain(model, diffusion, args, "cached", sampler, steps, device, opts.repeat)
+        t_u, out_u = _time_chain(model, diffusion, args, "uncached", sampler, steps, device, opts.repeat)
+        key = f"{sampler}{steps}"
+        result[f"{key}_cached_s"] = t_c
+        result[f"{key}_uncached_s"] = t_u
+        result[f"{key}_maxdiff_uncached"] = float((out_c - out_u).abs().max())
+    # the naive chain re-encodes every step; time it (and the other two) at --naive-steps for a fair ratio
+    n = opts.naive_steps
+    t_n, out_n = _time_chain(model, diffusion, args, "naive", "ddpm", n, device, 1)
+    t_c, out_c = _time_chain(model, diffusion, args, "cached", "ddpm", n, device, opts.repeat)
+    t_u, out_u = _time_chain(model, diffusion, args, "uncached", "ddpm", n, device, opts.repeat)
+    result.update({"naive_steps": n, "naive_s": t_n, "naive_cached_s": t_c, "naive_uncached_s": t_u,
+                   "naive_maxdiff": float((out_c - out_n).abs().max())})
+    # training steps/s (one process)
+    result.update(_train_speed(model_cfg, run, spec["train_batch"], device, opts.train_steps))
+    if device.startswith("cuda"):
+        result["peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    else:
+        result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return result
+
+
+def _train_speed(model_cfg: Any, run: Any, batch: int, device: str, steps: int) -> dict[str, Any]:
+    import tempfile
+
+    import torch
+
+    from metadp_deploy.policy.synthetic import SyntheticKeyposeDataset, collate
+    from metadp_deploy.policy.training import Trainer
+
+    ds = SyntheticKeyposeDataset(max(2, batch), image_size=model_cfg.image_size, camera_names=model_cfg.camera_names)
+    cfg = dataclasses.replace(model_cfg, language=dataclasses.replace(model_cfg.language, kind="hash", dim=16)
+                              if model_cfg.language.kind != "hash" else model_cfg.language)
+    tr_cfg = dataclasses.replace(run.train, batch_size=batch, val_fraction=0.0, steps=steps + 1)
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(dataclasses.replace(run, model=cfg, train=tr_cfg), ds, tmp, collate=collate,
+                          device=device, progress=False)
+        batches = [collate([ds[i % len(ds)] for i in range(batch)])]
+        trainer.train_step(batches[0])  # warm-up
+        _sync(device)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            trainer.train_step(batches[0])
+        _sync(device)
+        dt = time.perf_counter() - t0
+    del torch
+    return {"train_batch": batch, "train_steps_per_s": steps / dt}
+
+
+def _machine() -> dict[str, Any]:
+    import torch
+
+    info: dict[str, Any] = {"python": platform.python_version(), "torch": torch.__version__,
+                            "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                            "threads": torch.get_num_threads(), "load_avg": os.getloadavg()}
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name(0)
+    return info
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--configs", default="paper,cpu-small", help="comma list of " + ",".join(CONFIGS))
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--steps", type=int, default=100, help="DDPM steps of the full chain")
+    parser.add_argument("--naive-steps", type=int, default=10, help="steps of the naive (re-encoding) comparison")
+    parser.add_argument("--repeat", type=int, default=2, help="repetitions (best time is kept)")
+    parser.add_argument("--train-steps", type=int, default=5)
+    parser.add_argument("--json", help="write the results here")
+    parser.add_argument("--one", help=argparse.SUPPRESS)
+    opts = parser.parse_args()
+    if opts.one:
+        sys.stdout.write(json.dumps(run_one(opts.one, opts)) + "\n")
+        return 0
+    results = {"machine": _machine(), "runs": []}
+    for name in opts.configs.split(","):
+        if name not in CONFIGS:
+            parser.error(f"--configs: unknown {name!r}")
+        cmd = [sys.executable, __file__, "--one", name, "--device", opts.device, "--steps", str(opts.steps),
+               "--naive-steps", str(opts.naive_steps), "--repeat", str(opts.repeat),
+               "--train-steps", str(opts.train_steps)]
+        res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if res.returncode != 0:
+            sys.stderr.write(res.stderr)
+            return res.returncode
+        row = json.loads(res.stdout.strip().splitlines()[-1])
+        results["runs"].append(row)
+        sys.stdout.write(json.dumps(row, indent=1) + "\n")
+        sys.stdout.flush()
+    results["machine"]["load_avg_end"] = os.getloadavg()
+    if opts.json:
+        with open(opts.json, "w", encoding="utf-8") as fh:
+            json.dump(results, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,54 @@
+"""``metadp-deploy bench``: runtime benchmarks (``e2e`` step latency, ``transport``, ``servo`` jitter)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+HELP = "benchmark the runtime: e2e (per-stage keypose latency), transport (Zenoh), servo (loop jitter)"
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("what", choices=("e2e", "transport", "servo"), help="which benchmark")
+    parser.add_argument("--steps", type=int, default=20, help="e2e: keypose steps (default 20)")
+    parser.add_argument("--checkpoint", type=Path, help="e2e: checkpoint (default: the packaged one)")
+    parser.add_argument(
+        "--denoise-steps", type=int, default=0, help="e2e: denoising steps (default: checkpoint's)"
+    )
+    parser.add_argument(
+        "--messages", type=int, default=300, help="transport: messages per kind (default 300)"
+    )
+    parser.add_argument("--no-shm", action="store_true", help="transport: shared memory off")
+    parser.add_argument("--seconds", type=float, default=10.0, help="servo: duration (default 10 s)")
+    parser.add_argument(
+        "--backend", choices=("emulator", "direct"), default="emulator", help="servo: robot backend"
+    )
+    parser.add_argument("--json", action="store_true", help="print the result as JSON (last line)")
+
+
+def _table(result: dict[str, object]) -> str:
+    lines = [f"{'stage':<16} {'p50 ms':>9} {'p99 ms':>9} {'max ms':>9} {'n':>5}"]
+    for key, val in result.items():
+        if isinstance(val, dict) and "p50" in val:
+            lines.append(f"{key:<16} {val['p50']:>9.3f} {val['p99']:>9.3f} {val['max']:>9.3f} {val['n']:>5}")
+        else:
+            lines.append(f"{key:<16} {val}")
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    from metadp_deploy.runtime import bench
+
+    result: dict[str, object]
+    if args.what == "e2e":
+        result = bench.bench_e2e(args.steps, checkpoint=args.checkpoint, denoise_steps=args.denoise_steps)
+    elif args.what == "transport":
+        result = dict(bench.bench_transport(args.messages, shared_memory=not args.no_shm))
+    else:
+        result = bench.bench_servo(args.seconds, backend=args.backend)
+    print(_table(result))
+    if args.json:
+        sys.stdout.write(json.dumps(result) + "\n")
+    return 0

@@ -1,0 +1,79 @@
+"""``metadp-deploy eval``: per-task success rates on the twin over several runs and their median."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+
+HELP = "evaluate a checkpoint on the twin: per-task success over --runs runs of --episodes seeded episodes"
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--robot", choices=("sim-ur3", "sim-panda"), default="sim-ur3", help="twin robot")
+    parser.add_argument(
+        "--checkpoint", type=Path, help="MetaDP checkpoint folder (default: the packaged one)"
+    )
+    parser.add_argument(
+        "--task", action="append", help="task (repeat for several; default: the robot's default task)"
+    )
+    parser.add_argument("--episodes", type=int, default=25, help="episodes per run and task (default 25)")
+    parser.add_argument(
+        "--runs", type=int, default=5, help="runs (default 5); run r uses seeds seed+r*100000+i"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=1000, help="base seed (default 1000, apart from demo seeds)"
+    )
+    parser.add_argument(
+        "--policy", choices=("metadp", "expert"), default="metadp", help="policy (default metadp)"
+    )
+    parser.add_argument("--steps", type=int, default=0, help="denoising steps (default: the checkpoint's)")
+    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    parser.add_argument(
+        "--backend",
+        choices=("direct", "emulator"),
+        default="direct",
+        help="sim-ur3: direct (lock-step twin, fast; default) or emulator (UR emulator, real time)",
+    )
+    parser.add_argument("--json", action="store_true", help="print a JSON summary as the last line of stdout")
+
+
+def main(args: argparse.Namespace) -> int:
+    from metadp_deploy.runtime.embedded import DEFAULT_TASK, TwinRunConfig, run_twin
+    from metadp_deploy.runtime.episode import EpisodeConfig
+
+    if args.episodes < 1 or args.runs < 1:
+        raise ValueError(f"--episodes/--runs: expected >= 1, got {args.episodes}/{args.runs}")
+    tasks = args.task or [DEFAULT_TASK[args.robot]]
+    out: dict[str, dict[str, object]] = {}
+    for task in tasks:
+        rates: list[float] = []
+        for r in range(args.runs):
+            cfg = TwinRunConfig(
+                robot=args.robot,
+                task=task,
+                episodes=args.episodes,
+                seed=args.seed + r * 100000,
+                policy=args.policy,
+                checkpoint=args.checkpoint,
+                device=args.device,
+                episode=EpisodeConfig(steps=args.steps),
+                backend=args.backend if args.robot == "sim-ur3" else "direct",
+            )
+            results = run_twin(cfg)
+            rate = sum(1 for x in results if x.success) / len(results)
+            rates.append(rate)
+            print(
+                f"{task} run {r}: {rate:.2f} ({sum(1 for x in results if x.success)}/{len(results)})",
+                flush=True,
+            )
+        out[task] = {"runs": rates, "median": statistics.median(rates), "episodes": args.episodes}
+    print(f"{'task':<16} {'median':>7}  runs")
+    for task, row in out.items():
+        runs = " ".join(f"{v:.2f}" for v in row["runs"])  # type: ignore[attr-defined]
+        print(f"{task:<16} {row['median']:>7.2f}  {runs}")
+    if args.json:
+        sys.stdout.write(json.dumps({"robot": args.robot, "policy": args.policy, "tasks": out}) + "\n")
+    return 0

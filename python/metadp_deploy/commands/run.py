@@ -1,0 +1,138 @@
+"""``metadp-deploy run``: run MetaDP episodes on the twin (all nodes in one process) or on a real arm."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+HELP = "run MetaDP episodes: camera → policy → straight-line motions, on the twin or a real robot"
+
+logger = logging.getLogger(__name__)
+
+ROBOTS = ("sim-ur3", "sim-panda", "ur3", "panda")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--robot", choices=ROBOTS, default="sim-ur3", help="robot (default: sim-ur3, the twin)"
+    )
+    parser.add_argument("--host", help="robot controller IP (ur3, panda)")
+    parser.add_argument(
+        "--camera",
+        action="append",
+        default=[],
+        metavar="NAME=SERIAL",
+        help="real robot: a RealSense camera (repeatable)",
+    )
+    parser.add_argument("--calibration", type=Path, help="real robot: hand-eye calibration file or folder")
+    parser.add_argument(
+        "--task", help="twin task (default: peg-insertion for sim-ur3, square-peg for sim-panda)"
+    )
+    parser.add_argument("--instruction", help="language instruction (default: the task's first)")
+    parser.add_argument("--episodes", type=int, default=1, help="number of episodes (default 1)")
+    parser.add_argument("--seed", type=int, default=0, help="first scene seed (default 0)")
+    parser.add_argument(
+        "--checkpoint", type=Path, help="MetaDP checkpoint folder (default: the packaged one)"
+    )
+    parser.add_argument(
+        "--policy",
+        choices=("metadp", "expert"),
+        default="metadp",
+        help="metadp (the checkpoint) or expert (the twin's scripted expert, a reference run)",
+    )
+    parser.add_argument("--steps", type=int, default=0, help="denoising steps (default: the checkpoint's)")
+    parser.add_argument(
+        "--max-keyposes", type=int, default=25, help="keyposes per episode at most (default 25)"
+    )
+    parser.add_argument("--device", default="cpu", help="torch device of the policy (default cpu)")
+    parser.add_argument("--realtime", action="store_true", help="pace the twin by the wall clock")
+    parser.add_argument(
+        "--backend",
+        choices=("emulator", "direct"),
+        help="sim-ur3: emulator (UR emulator + UR socket client, real time; default) or direct (lock-step twin)",
+    )
+    parser.add_argument("--gui", action="store_true", help="show the PyBullet window (twin)")
+    parser.add_argument("--record", type=Path, metavar="FILE.rrd", help="save a rerun recording")
+    parser.add_argument("--json", action="store_true", help="print a JSON summary as the last line of stdout")
+
+
+def summarize(results: Sequence[Any]) -> dict[str, Any]:
+    """The ``--json`` summary: ``episodes`` (success, steps, latencies each) and ``success_rate``."""
+    eps = [r.to_dict() for r in results]
+    rate = sum(1 for e in eps if e["success"]) / len(eps) if eps else 0.0
+    return {
+        "episodes": [
+            {
+                "seed": e["seed"],
+                "success": e["success"],
+                "steps": e["steps"],
+                "latencies": e["latencies"],
+                "error": e["error"],
+                "duration": e["duration"],
+            }
+            for e in eps
+        ],
+        "success_rate": rate,
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    from metadp_deploy.runtime.episode import EpisodeConfig, EpisodeResult
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes: expected >= 1, got {args.episodes}")
+    if not 1 <= args.max_keyposes <= 25:
+        raise ValueError(f"--max-keyposes: expected 1..25, got {args.max_keyposes}")
+    if args.robot in ("ur3", "panda"):
+        from metadp_deploy.runtime.hardware import run_hardware
+
+        results = run_hardware(args)
+    else:
+        from metadp_deploy.runtime.embedded import TwinRunConfig, run_twin
+
+        if args.gui:
+            raise ValueError("--gui: this build of the twin renders headless only (PyBullet DIRECT mode)")
+        cfg = TwinRunConfig(
+            robot=args.robot,
+            task=args.task,
+            episodes=args.episodes,
+            seed=args.seed,
+            policy=args.policy,
+            checkpoint=args.checkpoint,
+            device=args.device,
+            episode=EpisodeConfig(max_keyposes=args.max_keyposes, steps=args.steps),
+            realtime=args.realtime,
+            backend=args.backend,
+        )
+        recorder = None
+        if args.record is not None:
+            from metadp_deploy.runtime.recording import RerunRecorder
+
+            recorder = RerunRecorder(args.record)
+
+        def report(res: EpisodeResult) -> None:
+            lat = res.latencies()
+            print(
+                f"episode seed={res.seed}: {'success' if res.success else 'failure'} in {res.steps} keyposes "
+                f"({res.duration:.1f} s; policy {lat['policy_time'] * 1e3:.0f} ms, "
+                f"plan {lat['plan_time'] * 1e3:.1f} ms, "
+                f"motion {lat['motion_time']:.2f} s){'' if res.error is None else ' — ' + res.error}",
+                flush=True,
+            )
+
+        try:
+            results = run_twin(cfg, on_episode=report, recorder=recorder)
+        finally:
+            if recorder is not None:
+                recorder.close()
+    summary = summarize(results)
+    n_ok = sum(1 for e in summary["episodes"] if e["success"])
+    print(f"summary: {n_ok}/{len(results)} successful (success rate {summary['success_rate']:.2f})")
+    if args.json:
+        sys.stdout.write(json.dumps(summary) + "\n")
+    return 0

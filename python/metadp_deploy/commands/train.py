@@ -1,0 +1,184 @@
+"""``metadp-deploy train``: train a MetaDP policy (one process, or many under ``torchrun``)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+HELP = "train a MetaDP policy on a keypose dataset (works under torchrun for multi-GPU / multi-node)"
+
+logger = logging.getLogger(__name__)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--data",
+        required=True,
+        metavar="DIR|synthetic:N[:TASKS]",
+        help="dataset folder (metadp_deploy.data), or 'synthetic:N' for N synthetic episodes "
+        "(smoke tests; TASKS is a comma list of pick_block,lift_block)",
+    )
+    parser.add_argument(
+        "--val-data",
+        metavar="DIR",
+        help="separate validation dataset (default: hold out a share of --data, see train.val_fraction)",
+    )
+    parser.add_argument("--out", required=True, type=Path, metavar="RUN_DIR", help="run folder")
+    parser.add_argument(
+        "--config", type=Path, metavar="FILE.toml", help="run config ([model], [loss], [train])"
+    )
+    parser.add_argument(
+        "--preset", help="base preset: paper, cpu-small, tiny (default: the config's, else paper)"
+    )
+    parser.add_argument("--steps", type=int, help="total optimizer steps (overrides train.steps)")
+    parser.add_argument("--batch-size", type=int, help="per-process batch size (overrides train.batch_size)")
+    parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR's latest checkpoint")
+    parser.add_argument("--device", help="torch device (default: CUDA if available, else CPU)")
+    parser.add_argument(
+        "--auto-workspace",
+        action="store_true",
+        help="set the workspace bounds from the data's end-effector positions ± 0.04 m",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _synthetic(spec: str, image_size: tuple[int, int], cameras: tuple[str, ...], seed: int) -> Any:
+    from metadp_deploy.policy.synthetic import SYNTHETIC_TASKS, SyntheticKeyposeDataset
+
+    parts = spec.split(":")
+    try:
+        n = int(parts[1])
+    except (IndexError, ValueError):
+        raise ValueError(f"--data: expected 'synthetic:N' with an integer N, got {spec!r}") from None
+    tasks = tuple(parts[2].split(",")) if len(parts) > 2 and parts[2] else tuple(SYNTHETIC_TASKS)[:1]
+    return SyntheticKeyposeDataset(n, image_size=image_size, camera_names=cameras, tasks=tasks, seed=seed)
+
+
+def _store_datasets(args: argparse.Namespace, run: Any) -> tuple[Any, Any, Any, Any]:
+    """(train set, validation set or None, collate, run) for an episode store folder (the data layer)."""
+    from metadp_deploy.config import from_dict
+    from metadp_deploy.policy.training import split_names
+
+    try:
+        from metadp_deploy.data.dataset import DatasetConfig, KeyposeDataset, collate
+        from metadp_deploy.data.labels import load_meta_labels
+    except ImportError as exc:
+        raise ImportError(f"--data {args.data}: the data layer is unavailable: {exc}") from exc
+    model = run.model
+    if model.image_size[0] != model.image_size[1]:
+        raise ValueError(f"model.image_size: the data layer makes square images, got {model.image_size}")
+    base = from_dict(DatasetConfig, {"image_size": model.image_size[0], **run.data}, where="data")
+    full = KeyposeDataset(args.data, dataclasses.replace(base, augment=False))
+    changes: dict[str, Any] = {}
+    vocab = [lab for lab in load_meta_labels().vocabulary if lab not in model.meta_labels]
+    if vocab and not args.resume:
+        changes["meta_labels"] = (*model.meta_labels, *vocab)
+    if run.train.workspace_from_data and not args.resume:
+        changes.update(workspace_min=tuple(full.bounds.lo), workspace_max=tuple(full.bounds.hi))
+    if changes:
+        logger.info("model config from the data: %s", changes)
+        run = dataclasses.replace(run, model=dataclasses.replace(model, **changes))
+    if args.val_data:
+        given = KeyposeDataset(args.val_data, dataclasses.replace(base, augment=False), bounds=full.bounds)
+        train = KeyposeDataset(args.data, base, bounds=full.bounds) if base.augment else full
+        return train, given, collate, run
+    train_names, val_names = split_names(list(full.episode_names), run.train.val_fraction, run.train.seed)
+    train = KeyposeDataset(
+        args.data, dataclasses.replace(base, episodes=tuple(train_names)), bounds=full.bounds
+    )
+    val: Any = None
+    if val_names:
+        val = KeyposeDataset(
+            args.data, dataclasses.replace(base, episodes=tuple(val_names), augment=False), bounds=full.bounds
+        )
+    logger.info("%d training / %d validation episodes", len(train_names), len(val_names))
+    return train, val, collate, run
+
+
+def _workspace_from(dataset: Any) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    import numpy as np
+    from tqdm import tqdm
+
+    from metadp_deploy.policy.normalization import bounds_from_positions
+
+    pts = []
+    for i in tqdm(range(len(dataset)), desc="workspace bounds", unit="item"):
+        item = dataset[i]
+        pts += [np.asarray(item["ee_pose"])[:3], np.asarray(item["target_pose"])[:3]]
+    return bounds_from_positions(np.stack(pts), 0.04)
+
+
+def main(args: argparse.Namespace) -> int:
+    from metadp_deploy.policy.config import load_run_config
+    from metadp_deploy.policy.training import Trainer
+
+    run = load_run_config(args.config, base=args.preset)
+    if args.preset and args.config:
+        logger.info("config %s on top of preset %s", args.config, args.preset)
+    train = run.train
+    if args.steps is not None:
+        train = dataclasses.replace(train, steps=args.steps, stages=())
+        if run.train.stages:
+            logger.warning("--steps overrides the staged schedule of the config")
+    if args.batch_size is not None:
+        train = dataclasses.replace(train, batch_size=args.batch_size)
+    run = dataclasses.replace(run, train=train)
+    if args.resume:
+        from metadp_deploy.policy.checkpoint import latest_checkpoint, load_checkpoint
+
+        found = latest_checkpoint(args.out)
+        if found is None:
+            raise FileNotFoundError(f"--resume: {args.out} has no checkpoint ('latest' is missing)")
+        ckpt = load_checkpoint(found)
+        run = dataclasses.replace(run, model=ckpt.model_cfg)  # the model is the checkpoint's
+        logger.info("resuming %s (step %d)", found, ckpt.step)
+    if args.data.startswith("synthetic:"):
+        from metadp_deploy.policy.synthetic import collate
+
+        dataset = _synthetic(args.data, run.model.image_size, run.model.camera_names, train.seed)
+        val = (
+            _synthetic(args.val_data, run.model.image_size, run.model.camera_names, train.seed + 1)
+            if args.val_data
+            else None
+        )
+        if args.auto_workspace and not args.resume:
+            lo, hi = _workspace_from(dataset)
+            logger.info("workspace bounds from the data: min %s, max %s", lo, hi)
+            run = dataclasses.replace(
+                run, model=dataclasses.replace(run.model, workspace_min=lo, workspace_max=hi)
+            )
+    else:
+        if not Path(args.data).exists():
+            raise FileNotFoundError(
+                f"--data: {args.data!r} does not exist (an episode store folder or synthetic:N)"
+            )
+        dataset, val, collate, run = _store_datasets(args, run)
+    trainer = Trainer(
+        run,
+        dataset,
+        args.out,
+        collate=collate,
+        val_dataset=val,
+        resume=args.resume,
+        device=args.device,
+        progress=not args.no_progress,
+    )
+    try:
+        metrics = trainer.fit()
+    finally:
+        trainer.close()
+    if trainer.rank == 0:
+        result: dict[str, Any] = {
+            "run_dir": str(args.out),
+            "step": trainer.step,
+            "checkpoint": str(args.out / "checkpoints" / f"step-{trainer.step:07d}"),
+        }
+        if metrics is not None:
+            result["val"] = dataclasses.asdict(metrics)
+        sys.stdout.write(json.dumps(result) + "\n")
+    return 0

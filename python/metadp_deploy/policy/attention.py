@@ -1,0 +1,205 @@
+"""Attention building blocks: relative 3D rotary position encoding, FiLM-controlled relative attention layers
+and the plain language attention (the layers of 3D Diffuser Actor, with MetaDP's control signal).
+
+Shapes: ``B`` batch, ``N``/``M`` tokens, ``F`` width, ``h`` heads, ``d = F / h``.
+
+Rotary code (3D Diffuser Actor's ``RotaryPositionEncoding3D``): ``F/3`` channels per axis laid out
+``[x | y | z]``; in each block channel pair ``k`` turns by ``p_axis · ω_k`` with ``ω_k = 10000^(−2k/(F/3))``.
+It is applied to the projected queries and keys **before** the head split (so one pair can straddle a head
+boundary when ``d`` is odd, as in the original). Since rotations compose, ``q_i · k_j`` depends on the
+positions only through ``p_i − p_j`` (MetaDP Eq. 3). Values are not rotated.
+
+FiLM (MetaDP Eq. 4): a layer with control takes ``film = (γ, β)`` of shape ``(B, 2F)`` and computes its
+queries from ``x + γ·x + β``; keys and values come from the unmodulated tokens, so they do not depend on the
+denoising step and can be cached across steps (:meth:`RotaryAttention.project_kv`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = [
+    "KV",
+    "FeedForward",
+    "LanguageAttentionLayer",
+    "RelativeAttentionLayer",
+    "Rope",
+    "RotaryAttention",
+    "RotaryPositionEncoding3D",
+    "apply_rotary",
+    "modulate",
+    "sinusoidal_embedding",
+]
+
+Rope = tuple[torch.Tensor, torch.Tensor]
+"""Rotary code ``(cos, sin)``, each ``(B, N, F)``."""
+
+KV = tuple[torch.Tensor, torch.Tensor]
+"""Projected keys (rotated) and values in head layout, each ``(B, h, M, d)``."""
+
+
+class RotaryPositionEncoding3D(nn.Module):
+    """xyz ``(B, N, 3)`` → rotary code ``(cos, sin)`` each ``(B, N, F)``; ``F`` must be a multiple of 6."""
+
+    def __init__(self, width: int) -> None:
+        super().__init__()
+        if width % 6 != 0:
+            raise ValueError(f"width: the 3D rotary code needs a multiple of 6, got {width}")
+        per_axis = width // 3
+        k = torch.arange(per_axis // 2, dtype=torch.float32)
+        freqs = torch.exp(k * (-2.0 * math.log(10000.0) / per_axis))
+        self.register_buffer("freqs", freqs, persistent=False)
+        self.width = width
+
+    def forward(self, xyz: torch.Tensor) -> Rope:
+        if xyz.shape[-1] != 3:
+            raise ValueError(f"xyz: expected (..., 3), got {tuple(xyz.shape)}")
+        with torch.no_grad():
+            freqs: torch.Tensor = self.freqs  # type: ignore[assignment]
+            angles = xyz.float()[..., :, None] * freqs  # (..., 3, F/6)
+            angles = angles.repeat_interleave(2, dim=-1).flatten(-2)  # (..., F): [x | y | z], pairs repeated
+            return angles.cos().to(xyz.dtype), angles.sin().to(xyz.dtype)
+
+
+def apply_rotary(x: torch.Tensor, rope: Rope) -> torch.Tensor:
+    """Rotate channel pairs of ``x (B, N, F)``: ``(a, b) → (a·cos − b·sin, b·cos + a·sin)``."""
+    cos, sin = rope
+    pairs = x.reshape(*x.shape[:-1], -1, 2)
+    rotated = torch.stack([-pairs[..., 1], pairs[..., 0]], dim=-1).flatten(-2)
+    return x * cos + rotated * sin
+
+
+def modulate(x: torch.Tensor, film: torch.Tensor | None) -> torch.Tensor:
+    """``x + γ·x + β`` for ``x (B, N, F)``, ``film (B, 2F)`` = ``[γ | β]``; identity if ``film`` is None."""
+    if film is None:
+        return x
+    gamma, beta = film.chunk(2, dim=-1)
+    return x * (1 + gamma[:, None]) + beta[:, None]
+
+
+def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """3D Diffuser Actor's ``SinusoidalPosEmb``: ``t (B,)`` → ``(B, dim)`` = ``[sin | cos]``."""
+    half = dim // 2
+    scale = math.log(10000) / (half - 1)
+    freqs = torch.exp(torch.arange(half, device=t.device, dtype=torch.float32) * -scale)
+    arg = t.float()[:, None] * freqs[None]
+    return torch.cat([arg.sin(), arg.cos()], dim=-1)
+
+
+class RotaryAttention(nn.Module):
+    """Multi-head attention whose queries and keys carry the rotary code (when given).
+
+    The keys/values of a token set can be projected once (:meth:`project_kv`) and reused.
+    """
+
+    def __init__(self, width: int, heads: int, dropout: float = 0.0) -> None:
+        super().__init__()
+        self.width, self.heads, self.dropout = width, heads, dropout
+        self.q_proj = nn.Linear(width, width)
+        self.kv_proj = nn.Linear(width, 2 * width)
+        self.out_proj = nn.Linear(width, width)
+        for lin in (self.q_proj, self.kv_proj):
+            nn.init.xavier_uniform_(lin.weight)
+            nn.init.zeros_(lin.bias)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def _split(self, x: torch.Tensor) -> torch.Tensor:
+        return x.reshape(*x.shape[:-1], self.heads, -1).transpose(1, 2)  # (B, h, N, d)
+
+    def project_kv(self, value: torch.Tensor, rope: Rope | None) -> KV:
+        """Keys (rotated) and values of ``value (B, M, F)`` in head layout."""
+        k, v = self.kv_proj(value).chunk(2, dim=-1)
+        if rope is not None:
+            k = apply_rotary(k, rope)
+        return self._split(k), self._split(v)
+
+    def forward(
+        self,
+        query: torch.Tensor,
+        kv: KV,
+        query_rope: Rope | None,
+        key_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Attend ``query (B, N, F)`` to ``kv``; ``key_mask (B, M)``, True attends. → ``(B, N, F)``."""
+        q = self.q_proj(query)
+        if query_rope is not None:
+            q = apply_rotary(q, query_rope)
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        drop = self.dropout if self.training else 0.0
+        out = F.scaled_dot_product_attention(self._split(q), kv[0], kv[1], attn_mask=mask, dropout_p=drop)
+        result: torch.Tensor = self.out_proj(out.transpose(1, 2).flatten(-2))
+        return result
+
+
+class RelativeAttentionLayer(nn.Module):
+    """Relative (rotary) cross- or self-attention with post-LayerNorm and FiLM on the query side.
+
+    ``out = LN(query + Attn(modulate(query, film), value))``. Self-attention is ``value = query``.
+    """
+
+    def __init__(self, width: int, heads: int) -> None:
+        super().__init__()
+        self.attn = RotaryAttention(width, heads)
+        self.norm = nn.LayerNorm(width)
+
+    def forward(
+        self,
+        query: torch.Tensor,
+        kv: KV,
+        query_rope: Rope | None,
+        film: torch.Tensor | None = None,
+        key_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        out = self.attn(modulate(query, film), kv, query_rope, key_mask)
+        result: torch.Tensor = self.norm(query + out)
+        return result
+
+
+class FeedForward(nn.Module):
+    """3D Diffuser Actor's ``FeedforwardLayer``: ``x' = modulate(x); LN(x' + W2 ReLU(W1 x'))``, hidden = F."""
+
+    def __init__(self, width: int, hidden: int | None = None) -> None:
+        super().__init__()
+        hidden = hidden or width
+        self.linear1 = nn.Linear(width, hidden)
+        self.linear2 = nn.Linear(hidden, width)
+        self.norm = nn.LayerNorm(width)
+        for lin in (self.linear1, self.linear2):
+            nn.init.xavier_uniform_(lin.weight)
+
+    def forward(self, x: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
+        x = modulate(x, film)
+        result: torch.Tensor = self.norm(x + self.linear2(F.relu(self.linear1(x))))
+        return result
+
+
+class LanguageAttentionLayer(nn.Module):
+    """Plain cross-attention to language tokens (no rotary code, no FiLM), DETR-style post-norm.
+
+    ``x = LN(x + drop(Attn(x + sem_pos, lang)))`` then, with ``ffn``, ``x = LN(x + drop(FFN_4F(x)))``.
+    """
+
+    def __init__(self, width: int, heads: int, dropout: float, ffn: bool) -> None:
+        super().__init__()
+        self.attn = RotaryAttention(width, heads, dropout=dropout)
+        self.norm1 = nn.LayerNorm(width)
+        self.drop = nn.Dropout(dropout)
+        self.ffn: nn.Sequential | None = None
+        if ffn:
+            self.ffn = nn.Sequential(
+                nn.Linear(width, 4 * width), nn.ReLU(), nn.Dropout(dropout), nn.Linear(4 * width, width)
+            )
+            self.norm2 = nn.LayerNorm(width)
+
+    def forward(
+        self, x: torch.Tensor, kv: KV, lang_mask: torch.Tensor | None, sem_pos: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        q = x if sem_pos is None else x + sem_pos
+        x = self.norm1(x + self.drop(self.attn(q, kv, None, lang_mask)))
+        if self.ffn is not None:
+            x = self.norm2(x + self.drop(self.ffn(x)))
+        return x

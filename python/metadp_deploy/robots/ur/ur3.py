@@ -1,0 +1,908 @@
+"""The UR3 over plain TCP: realtime state, the project's control program, dashboard and Robotiq gripper.
+
+::
+
+    from metadp_deploy.robots.ur import UR3, UR3Config
+
+    with UR3(UR3Config(host="192.168.1.10")) as robot:   # connects, uploads the control program
+        state = robot.wait_state()                        # clocked by the controller's frames
+        robot.servo_joints(state.q + 0.001)               # streamed at the controller's rate
+        robot.set_gripper(False)                          # close
+
+The servo stream runs in one thread, woken by every realtime frame (125 Hz on a CB3, 500 Hz on an e-Series):
+it parses the frame, publishes the state, and immediately sends the current setpoint to the control program
+over the reverse interface (see :mod:`.script`). :meth:`UR3.servo_joints` only validates and stores the
+target,
+so a control loop never blocks on the network. Timing practice (see the runtime notes): optionally
+sleep-then-spin before the expected frame (``spin_s``), optional ``SCHED_FIFO`` priority and 1 ns timer slack
+for
+that thread, and no other busy thread in the driver. :meth:`UR3.set_servo_callback` lets a planner run inside
+that thread, so a new setpoint is computed from the frame it answers.
+
+Safety: the controller stops the arm if setpoints stop for ``read_timeout_ms`` (the program's read timeout);
+a protective stop is reported and never unlocked automatically (:meth:`UR3.unlock_protective_stop` is for an
+explicit operator command); invalid targets raise :class:`RobotCommandError` and nothing is sent.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import dataclasses
+import logging
+import math
+import os
+import select
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from metadp_deploy.robots.base import (
+    DeviceAlreadyConnectedError,
+    DeviceNotConnectedError,
+    GripperState,
+    Robot,
+    RobotCommandError,
+    RobotFaultError,
+    RobotState,
+    StaleStateError,
+)
+from metadp_deploy.robots.ur._geometry import pose6_to_pose7
+from metadp_deploy.robots.ur.constants import (
+    CB3_PERIOD,
+    DASHBOARD_PORT,
+    E_SERIES_PERIOD,
+    EMERGENCY_SAFETY_MODES,
+    PRIMARY_PORT,
+    PROTECTIVE_SAFETY_MODES,
+    REALTIME_PORT,
+    ROBOTIQ_PORT,
+    SECONDARY_PORT,
+    SERVOJ_GAIN_RANGE,
+    SERVOJ_LOOKAHEAD_RANGE,
+    UR3_JOINT_LOWER,
+    UR3_JOINT_UPPER,
+    UR3_VELOCITY_LIMITS,
+    ControlMode,
+    FreedriveAction,
+    ProgramState,
+    RobotMode,
+)
+from metadp_deploy.robots.ur.dashboard import DashboardClient
+from metadp_deploy.robots.ur.primary import PrimaryClient
+from metadp_deploy.robots.ur.realtime import (
+    FRAME_LENGTHS,
+    FrameSplitter,
+    RealtimeState,
+    expected_frame_length,
+)
+from metadp_deploy.robots.ur.reverse import ReverseInterfaceError, ReverseInterfaceServer, pack_message
+from metadp_deploy.robots.ur.robotiq import RobotiqGripper
+from metadp_deploy.robots.ur.script import ControlProgramConfig, clamp_read_timeout_ms, render_control_program
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["UR3", "ServoLog", "UR3Config"]
+
+
+@dataclasses.dataclass(frozen=True)
+class UR3Config:
+    """Connection and servo settings (loadable from TOML with :func:`metadp_deploy.config.from_dict`).
+
+    Attributes:
+        host: controller address.
+        realtime_port, primary_port, secondary_port, dashboard_port, gripper_port: controller ports.
+        reverse_host: the host's address as the robot sees it (default: the local address of the realtime
+            connection, which is right whenever the robot can reach the host on that interface).
+        reverse_port: host port the control program connects back to (0: a free port).
+        servoj_gain: servoj gain, 100 … 2000 (URCL's default 2000).
+        servoj_lookahead: servoj lookahead time, 0.03 … 0.2 s (URCL's default 0.03).
+        read_timeout_ms: the program stops the arm when no setpoint arrives for this long; clamped to
+            [one period, 200 ms]. Above URCL's 20 ms because the host is a Python process on a non-RT kernel.
+        stale_periods: a state older than this many control periods is stale (and ``wait_state`` times out).
+        power_on: on connect, power the arm on and release the brakes through the dashboard if it is not
+            running yet (off by default: powering a robot is the operator's decision).
+        power_on_timeout: seconds to wait for the arm to reach RUNNING after ``power_on``.
+        autostart_program: upload the control program on connect.
+        program_connect_timeout: seconds to wait for the program to connect back.
+        check_speed: refuse (``RobotCommandError``) a target that implies a joint speed over the limit within
+            one period of the previous target, instead of letting the controller protective-stop.
+        gripper: connect the Robotiq 2F-85 (URCap socket) and activate it.
+        gripper_poll_hz: how often the gripper position is read for the state.
+        gripper_speed, gripper_force: Robotiq SPE/FOR registers (0 … 255) used when none is given.
+        speedj_acceleration, stop_acceleration: rad/s² for speedj and for the program's stopj.
+        spin_s: sleep until this long before the expected frame, then poll the socket without sleeping
+            (0: plain blocking wait; costs CPU, lowers wake-up latency).
+        realtime_priority: SCHED_FIFO priority of the servo thread; the driver's reader threads get one less and
+            the GIL switch interval is cut to 0.2 ms, so no thread holding the GIL is preempted by ordinary
+            processes (None: normal scheduling; needs
+        CAP_SYS_NICE).
+        timer_slack_ns: timer slack of the servo thread (Linux prctl), ns; None leaves it.
+        connect_timeout: seconds for each connection and the first state frame.
+    """
+
+    host: str = "127.0.0.1"
+    realtime_port: int = REALTIME_PORT
+    primary_port: int = PRIMARY_PORT
+    secondary_port: int = SECONDARY_PORT
+    dashboard_port: int = DASHBOARD_PORT
+    gripper_port: int = ROBOTIQ_PORT
+    reverse_host: str | None = None
+    reverse_port: int = 0
+    servoj_gain: float = 2000.0
+    servoj_lookahead: float = 0.03
+    read_timeout_ms: int = 50
+    stale_periods: float = 12.0
+    power_on: bool = False
+    power_on_timeout: float = 30.0
+    autostart_program: bool = True
+    program_connect_timeout: float = 3.0
+    check_speed: bool = True
+    gripper: bool = True
+    gripper_poll_hz: float = 20.0
+    gripper_speed: int = 255
+    gripper_force: int = 150
+    speedj_acceleration: float = 4.0
+    stop_acceleration: float = 4.0
+    spin_s: float = 0.0
+    realtime_priority: int | None = None
+    timer_slack_ns: int | None = 1
+    connect_timeout: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("realtime_port", "primary_port", "secondary_port", "dashboard_port", "gripper_port"):
+            v = getattr(self, name)
+            if not 0 < v < 65536:
+                raise ValueError(f"{name}: expected 1..65535, got {v}")
+        if not 0 <= self.reverse_port < 65536:
+            raise ValueError(f"reverse_port: expected 0..65535, got {self.reverse_port}")
+        glo, ghi = SERVOJ_GAIN_RANGE
+        if not glo <= self.servoj_gain <= ghi:
+            raise ValueError(f"servoj_gain: expected {glo:g}..{ghi:g}, got {self.servoj_gain}")
+        llo, lhi = SERVOJ_LOOKAHEAD_RANGE
+        if not llo <= self.servoj_lookahead <= lhi:
+            raise ValueError(f"servoj_lookahead: expected {llo}..{lhi} s, got {self.servoj_lookahead}")
+        if not 1 <= self.read_timeout_ms <= 200:
+            raise ValueError(f"read_timeout_ms: expected 1..200 ms, got {self.read_timeout_ms}")
+        if not self.stale_periods >= 2:
+            raise ValueError(f"stale_periods: expected >= 2, got {self.stale_periods}")
+        for name in ("gripper_speed", "gripper_force"):
+            v = getattr(self, name)
+            if not 0 <= v <= 255:
+                raise ValueError(f"{name}: expected 0..255, got {v}")
+        if not 0 < self.gripper_poll_hz <= 100:
+            raise ValueError(f"gripper_poll_hz: expected 0 < hz <= 100, got {self.gripper_poll_hz}")
+        if not 0 <= self.spin_s <= 0.002:
+            raise ValueError(f"spin_s: expected 0..0.002 s, got {self.spin_s}")
+        if self.realtime_priority is not None and not 1 <= self.realtime_priority <= 99:
+            raise ValueError(f"realtime_priority: expected 1..99 or None, got {self.realtime_priority}")
+        if not self.connect_timeout > 0 or not self.program_connect_timeout > 0:
+            raise ValueError("connect_timeout and program_connect_timeout must be > 0 s")
+
+
+class ServoLog:
+    """Per-cycle timing of the servo thread, in a ring of ``capacity`` entries (host monotonic seconds).
+
+    Columns: ``recv`` (frame received), ``send`` (setpoint sent, nan if none), ``frame_time`` (the frame's
+    ``test_value``: the emulator's send time; 0 on a real controller), ``batch`` (frames that arrived
+    together:
+    > 1 means the thread woke late and skipped periods), ``latency`` (for the first send of a new target: send
+    time minus the :meth:`UR3.servo_joints` call, else nan).
+    """
+
+    COLUMNS = ("recv", "send", "frame_time", "batch", "latency")
+
+    def __init__(self, capacity: int = 1 << 18) -> None:
+        self.capacity = capacity
+        self._data = np.full((capacity, len(self.COLUMNS)), np.nan)
+        self._n = 0
+
+    def record(self, recv: float, send: float, frame_time: float, batch: int, latency: float) -> None:
+        row = self._data[self._n % self.capacity]
+        row[0], row[1], row[2], row[3], row[4] = recv, send, frame_time, batch, latency
+        self._n += 1
+
+    def clear(self) -> None:
+        self._n = 0
+
+    def arrays(self) -> dict[str, NDArray[np.float64]]:
+        """The recorded cycles in order, one ``(n,)`` array per column."""
+        n = min(self._n, self.capacity)
+        start = self._n % self.capacity if self._n > self.capacity else 0
+        rows = np.roll(self._data[:n], -start, axis=0) if start else self._data[:n].copy()
+        return {c: rows[:, i] for i, c in enumerate(self.COLUMNS)}
+
+
+def _set_timer_slack(ns: int) -> None:
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        logger.debug("timer slack: prctl not available")
+
+
+ServoCallback = Callable[[RobotState], NDArray[np.float64] | None]
+#: Marker: the program ended on its own; the reason is read from the controller's messages when asked for.
+_ENDED_BY_ITSELF = "\x00ended"
+
+
+class UR3(Robot):
+    """A UR3 (CB3 or e-Series software) driven through its TCP interfaces; see the module docstring.
+
+    Args:
+        config: connection and servo settings.
+    """
+
+    name = "ur3"
+    dof = 6
+
+    def __init__(self, config: UR3Config | None = None) -> None:
+        self.config = config or UR3Config()
+        self.control_rate_hz = 125.0
+        self.period = CB3_PERIOD
+        self.version: tuple[int, int] | None = None
+        self.primary: PrimaryClient | None = None
+        self.secondary: PrimaryClient | None = None
+        self.dashboard: DashboardClient | None = None
+        self.gripper: RobotiqGripper | None = None
+        self.reverse: ReverseInterfaceServer | None = None
+        self.servo_log = ServoLog()
+        self._rt: socket.socket | None = None
+        self._splitter = FrameSplitter()
+        self._cond = threading.Condition()
+        self._state: RobotState | None = None
+        self._rt_state: RealtimeState | None = None
+        self._frames = 0
+        self._link_error: str | None = None
+        self._running = False
+        self._thread: threading.Thread | None = None
+        self._gripper_thread: threading.Thread | None = None
+        self._gripper_state = GripperState(width=float("nan"), is_open=True)
+        self._gripper_open_cmd = True
+        # command shared with the servo thread (guarded by _cond)
+        self._mode = ControlMode.IDLE
+        self._values: tuple[float, ...] = (0.0,) * 6
+        self._target_time = math.nan
+        self._target_sent = True
+        self._last_target: NDArray[np.float64] | None = None
+        self._freedrive_action = FreedriveAction.NOOP
+        self._callback: ServoCallback | None = None
+        self._program_active = False
+        self._program_end_reason = ""
+        self._stopped_by_user = False
+        self._texts_at_start = 0
+
+    # ---- limits ---------------------------------------------------------------------------------------
+    @property
+    def joint_limits(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        return UR3_JOINT_LOWER.copy(), UR3_JOINT_UPPER.copy()
+
+    @property
+    def joint_velocity_limits(self) -> NDArray[np.float64]:
+        return UR3_VELOCITY_LIMITS.copy()
+
+    def __str__(self) -> str:
+        return f"UR3({self.config.host})"
+
+    # ---- lifecycle ------------------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Connect every interface, wait for the first state frame and (by default) start the control program.
+
+        Raises:
+            DeviceAlreadyConnectedError: already connected.
+            ConnectionError: an interface is unreachable, no frame arrives, or the program does not connect
+            back.
+        """
+        if self._running:
+            raise DeviceAlreadyConnectedError(f"{self}: already connected")
+        cfg = self.config
+        self._link_error = None
+        self._program_active = False
+        self._program_end_reason = ""
+        self._stopped_by_user = False
+        self._frames = 0
+        self._state = None
+        try:
+            helper_prio = None if cfg.realtime_priority is None else max(1, cfg.realtime_priority - 1)
+            if cfg.realtime_priority is not None:
+                # A short GIL switch interval lets the FIFO servo thread take the GIL quickly from other threads.
+                sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
+            self.secondary = PrimaryClient(
+                cfg.host, cfg.secondary_port, timeout=cfg.connect_timeout, thread_priority=helper_prio
+            )
+            version = self.secondary.connect()
+            self.version = version.version
+            if version.major >= 5:
+                self.period, self.control_rate_hz = E_SERIES_PERIOD, 500.0
+            else:
+                self.period, self.control_rate_hz = CB3_PERIOD, 125.0
+            expected = expected_frame_length(version.version)
+            self._splitter = FrameSplitter(frozenset(FRAME_LENGTHS))
+            self.primary = PrimaryClient(
+                cfg.host, cfg.primary_port, timeout=cfg.connect_timeout, thread_priority=helper_prio
+            )
+            self.primary.connect()
+            rt = socket.create_connection((cfg.host, cfg.realtime_port), timeout=cfg.connect_timeout)
+            rt.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            rt.settimeout(None)
+            self._rt = rt
+            self.dashboard = DashboardClient(cfg.host, cfg.dashboard_port, timeout=cfg.connect_timeout)
+            self.dashboard.connect()
+            if cfg.gripper:
+                self.gripper = RobotiqGripper(cfg.host, cfg.gripper_port, timeout=cfg.connect_timeout)
+                self.gripper.connect()
+                self.gripper.activate()
+            reverse_host = cfg.reverse_host or rt.getsockname()[0]
+            self.reverse = ReverseInterfaceServer(reverse_host, cfg.reverse_port)
+            self._running = True
+            self._thread = threading.Thread(target=self._servo_loop, name="ur3-servo", daemon=True)
+            self._thread.start()
+            first = self.wait_state(timeout=cfg.connect_timeout)
+            rt_state = self._rt_state
+            if rt_state is not None and rt_state.length != expected:
+                logger.warning(
+                    "%s: software %d.%d should send %d-byte realtime frames, got %d; parsing by prefix",
+                    self,
+                    *version.version,
+                    expected,
+                    rt_state.length,
+                )
+            logger.info(
+                "%s: connected, URControl %d.%d.%d, %g Hz, q=%s",
+                self,
+                version.major,
+                version.minor,
+                version.bugfix,
+                self.control_rate_hz,
+                np.round(first.q, 4).tolist(),
+            )
+            if cfg.gripper:
+                self._gripper_thread = threading.Thread(
+                    target=self._gripper_loop, name="ur3-gripper", daemon=True
+                )
+                self._gripper_thread.start()
+            if cfg.power_on:
+                self.power_on(cfg.power_on_timeout)
+            if cfg.autostart_program:
+                self.start_program()
+        except BaseException:
+            self._teardown()
+            raise
+
+    def disconnect(self) -> None:
+        """Stop the control program (the arm brakes), stop the threads and close every connection."""
+        if self._program_active and self.reverse is not None and self.reverse.connected:
+            with self._cond:
+                self._mode = ControlMode.STOPPED
+            time.sleep(3 * self.period)  # let the servo thread deliver the STOPPED message
+        self._teardown()
+
+    def _teardown(self) -> None:
+        self._running = False
+        with self._cond:
+            self._cond.notify_all()
+        rt, self._rt = self._rt, None
+        if rt is not None:
+            with contextlib.suppress(OSError):
+                rt.shutdown(socket.SHUT_RDWR)
+            rt.close()
+        for t in (self._thread, self._gripper_thread):
+            if t is not None and t is not threading.current_thread():
+                t.join(timeout=2.0)
+        self._thread = self._gripper_thread = None
+        for closer in (self.reverse, self.gripper, self.dashboard, self.primary, self.secondary):
+            if closer is not None:
+                closer.close()
+        self.reverse = self.gripper = self.dashboard = self.primary = self.secondary = None
+        self._program_active = False
+
+    @property
+    def is_connected(self) -> bool:
+        return self._running and self._link_error is None
+
+    def _check_link(self) -> None:
+        if not self._running:
+            raise DeviceNotConnectedError(f"{self}: not connected (call connect())")
+        if self._link_error is not None:
+            raise DeviceNotConnectedError(f"{self}: link lost: {self._link_error}; reconnect to continue")
+
+    # ---- control program ------------------------------------------------------------------------------
+    def power_on(self, timeout: float = 30.0) -> None:
+        """Power on and release the brakes through the dashboard, then wait until the robot mode is RUNNING.
+
+        Raises:
+            RobotFaultError: the arm did not reach RUNNING within ``timeout`` s.
+        """
+        self._check_link()
+        if self.dashboard is None:
+            raise DeviceNotConnectedError(f"{self}: dashboard not connected")
+        deadline = time.monotonic() + timeout
+        rt = self._rt_state
+        if rt is not None and rt.robot_mode == RobotMode.RUNNING:
+            return
+        logger.info("%s: powering on and releasing the brakes", self)
+        self.dashboard.power_on()
+        while self.dashboard.robot_mode() not in (RobotMode.IDLE, RobotMode.RUNNING):
+            if time.monotonic() > deadline:
+                raise RobotFaultError(f"{self}: the arm did not power on within {timeout:.0f} s")
+            time.sleep(0.1)
+        self.dashboard.brake_release()
+        while self.dashboard.robot_mode() != RobotMode.RUNNING:
+            if time.monotonic() > deadline:
+                raise RobotFaultError(f"{self}: the brakes did not release within {timeout:.0f} s")
+            time.sleep(0.1)
+        # wait until the frames say so too
+        with self._cond:
+            self._cond.wait_for(
+                lambda: self._rt_state is not None and self._rt_state.robot_mode == RobotMode.RUNNING,
+                max(0.1, deadline - time.monotonic()),
+            )
+
+    def start_program(self) -> None:
+        """Upload the control program over the secondary interface and wait for it to connect back.
+
+        Raises:
+            RobotFaultError: the arm is in a protective/emergency stop (unlock it first, explicitly).
+            ConnectionError: the program did not connect back (the controller's messages are included).
+        """
+        self._check_link()
+        state = self.read_state()
+        if state.is_fault:
+            raise RobotFaultError(
+                f"{self}: cannot start the control program during a protective or emergency stop; "
+                "inspect the cause, then unlock explicitly (UR3.unlock_protective_stop())"
+            )
+        if self.reverse is None or self.secondary is None or self.primary is None:
+            raise DeviceNotConnectedError(f"{self}: not connected")
+        cfg = self.config
+        program = render_control_program(
+            ControlProgramConfig(
+                host=self.reverse.host,
+                port=self.reverse.port,
+                step_time=self.period,
+                lookahead_time=cfg.servoj_lookahead,
+                gain=cfg.servoj_gain,
+                speedj_acceleration=cfg.speedj_acceleration,
+                stop_acceleration=cfg.stop_acceleration,
+            )
+        )
+        with self._cond:
+            self._program_active = False
+            self._mode = ControlMode.IDLE
+            self._last_target = None
+            self._freedrive_action = FreedriveAction.NOOP
+        self._texts_at_start = self.primary.text_count
+        self.secondary.send_script(program)
+        try:
+            self.reverse.accept(cfg.program_connect_timeout)
+        except ReverseInterfaceError as exc:
+            texts = self.primary.texts_since(self._texts_at_start)
+            raise ConnectionError(f"{self}: {exc}; controller messages: {texts or 'none'}") from exc
+        with self._cond:
+            self._program_active = True
+            self._program_end_reason = ""
+            self._stopped_by_user = False
+            # the program is connected; wait until a frame also reports it running (frames sent before it
+            # started
+            # still say stopped)
+            self._cond.wait_for(
+                lambda: (
+                    (self._state is not None and self._state.program_running) or self._link_error is not None
+                ),
+                cfg.program_connect_timeout,
+            )
+        logger.info(
+            "%s: control program running (reverse interface %s:%d)",
+            self,
+            self.reverse.host,
+            self.reverse.port,
+        )
+
+    @property
+    def program_active(self) -> bool:
+        """The control program is connected and streaming."""
+        return self._program_active
+
+    @property
+    def program_end_reason(self) -> str:
+        """Why the control program last ended, '' while it runs.
+
+        For a program that ended on its own this is the controller's messages since it started (its own
+        ``metadp:`` messages, protective stops, runtime errors); they may arrive on the primary interface a
+        little after the program closed its connection, so the text is built when asked for.
+        """
+        if self._program_end_reason != _ENDED_BY_ITSELF:
+            return self._program_end_reason
+        texts = self.primary.texts_since(self._texts_at_start) if self.primary is not None else []
+        ours = [
+            t
+            for t in texts
+            if t.startswith(("metadp:", "C1", "Runtime", "Protective", "Syntax"))
+            and t not in ("metadp: control program started", "metadp: control program ended")
+        ]
+        return "; ".join(ours[-3:]) if ours else "the control program closed the reverse interface"
+
+    # ---- state ----------------------------------------------------------------------------------------
+    @property
+    def stale_timeout(self) -> float:
+        """Seconds after which a state is stale."""
+        return self.config.stale_periods * self.period
+
+    def read_state(self) -> RobotState:
+        self._check_link()
+        st = self._state
+        if st is None:
+            raise StaleStateError(f"{self}: no state frame received yet")
+        age = time.monotonic() - st.timestamp
+        if age > self.stale_timeout:
+            raise StaleStateError(
+                f"{self}: last state frame is {age * 1000:.1f} ms old "
+                f"(limit {self.stale_timeout * 1000:.1f} ms)"
+            )
+        return st
+
+    def wait_state(self, timeout: float | None = None) -> RobotState:
+        limit = self.stale_timeout if timeout is None else timeout
+        with self._cond:
+            start = self._frames
+            if not self._cond.wait_for(
+                lambda: self._frames != start or not self._running or self._link_error is not None, limit
+            ):
+                raise StaleStateError(f"{self}: no state frame within {limit * 1000:.1f} ms")
+        self._check_link()
+        st = self._state
+        if st is None:  # pragma: no cover - set before _frames moves
+            raise StaleStateError(f"{self}: no state frame")
+        return st
+
+    @property
+    def realtime_state(self) -> RealtimeState | None:
+        """The last parsed realtime frame (all controller fields)."""
+        return self._rt_state
+
+    def _make_state(self, rt: RealtimeState, t: float) -> RobotState:
+        safety = rt.safety_mode
+        return RobotState(
+            timestamp=t,
+            q=rt.q_actual,
+            qd=rt.qd_actual,
+            tcp_pose=pose6_to_pose7(rt.tool_vector_actual),
+            gripper=self._gripper_state,
+            controller_time=rt.time,
+            protective_stop=safety in PROTECTIVE_SAFETY_MODES,
+            emergency_stop=safety in EMERGENCY_SAFETY_MODES,
+            program_running=rt.program_state == ProgramState.PLAYING
+            if rt.program_state is not None
+            else True,
+            speed_scaling=float(rt.speed_scaling),
+        )
+
+    # ---- servo thread -----------------------------------------------------------------------------------
+    def _servo_loop(self) -> None:
+        cfg = self.config
+        if cfg.timer_slack_ns is not None:
+            _set_timer_slack(cfg.timer_slack_ns)
+        if cfg.realtime_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.realtime_priority))
+            except (OSError, AttributeError) as exc:
+                logger.warning(
+                    "%s: SCHED_FIFO %d refused (%s); running with normal priority",
+                    self,
+                    cfg.realtime_priority,
+                    exc,
+                )
+        rt = self._rt
+        if rt is None:
+            return
+        poller = select.poll()
+        poller.register(rt.fileno(), select.POLLIN)
+        expected_next = 0.0
+        try:
+            while self._running:
+                if cfg.spin_s > 0 and expected_next > 0:
+                    wake = expected_next - cfg.spin_s
+                    now = time.monotonic()
+                    if wake > now:
+                        time.sleep(wake - now)
+                    spin_until = expected_next + self.period
+                    while time.monotonic() < spin_until and not poller.poll(0):
+                        pass
+                events = poller.poll(max(1, int(self.stale_timeout * 1000)))
+                if not self._running:
+                    return
+                if not events:
+                    continue  # stale: read_state/wait_state report it
+                data = rt.recv(65536)
+                if not data:
+                    raise ConnectionError("realtime connection closed by the controller")
+                t_recv = time.monotonic()
+                states = self._splitter.feed(data)
+                if not states:
+                    continue
+                rt_state = states[-1]
+                expected_next = t_recv + self.period
+                state = self._make_state(rt_state, t_recv)
+                with self._cond:
+                    self._rt_state = rt_state
+                    self._state = state
+                    self._frames += len(states)
+                    self._cond.notify_all()
+                t_send, latency = self._send_setpoint(state)
+                self.servo_log.record(t_recv, t_send, rt_state.test_value, len(states), latency)
+        except (OSError, ConnectionError) as exc:
+            reason = str(exc) or type(exc).__name__
+            logger.error("%s: link lost: %s", self, reason)
+            with self._cond:
+                self._link_error = reason
+                self._program_active = False
+                self._cond.notify_all()
+            if self.reverse is not None:
+                self.reverse.drop()  # send nothing further
+
+    def _send_setpoint(self, state: RobotState) -> tuple[float, float]:
+        """Send this cycle's message (called in the servo thread). Returns (send time, new-target latency)."""
+        reverse = self.reverse
+        if not self._program_active or reverse is None:
+            return math.nan, math.nan
+        if reverse.poll_closed():
+            self._on_program_ended()
+            return math.nan, math.nan
+        callback = self._callback
+        if callback is not None:
+            try:
+                q = callback(state)
+                if q is not None:
+                    self._store_target(q, time.monotonic())
+            except Exception:
+                logger.exception("%s: servo callback failed; holding the last target and removing it", self)
+                self._callback = None
+        with self._cond:
+            mode = self._mode
+            values = self._values
+            fresh = not self._target_sent
+            t_target = self._target_time
+            self._target_sent = True
+            if mode == ControlMode.FREEDRIVE:
+                values = (float(self._freedrive_action), 0.0, 0.0, 0.0, 0.0, 0.0)
+                self._freedrive_action = FreedriveAction.NOOP
+        timeout = clamp_read_timeout_ms(self.config.read_timeout_ms, self.period)
+        try:
+            msg = pack_message(timeout, values, mode, scaled=mode != ControlMode.FREEDRIVE)
+            reverse.send(msg)
+        except ReverseInterfaceError:
+            self._on_program_ended()
+            return math.nan, math.nan
+        t_send = time.monotonic()
+        if mode == ControlMode.STOPPED:
+            with self._cond:
+                self._program_active = False
+                self._program_end_reason = "stopped by the host"
+        return t_send, (t_send - t_target) if fresh else math.nan
+
+    def _on_program_ended(self) -> None:
+        with self._cond:
+            was_active = self._program_active
+            self._program_active = False
+            self._program_end_reason = _ENDED_BY_ITSELF
+        if was_active:
+            logger.warning("%s: the control program ended (see UR3.program_end_reason)", self)
+        if self.reverse is not None:
+            self.reverse.drop()
+
+    # ---- gripper thread -----------------------------------------------------------------------------------
+    def _gripper_loop(self) -> None:
+        period = 1.0 / self.config.gripper_poll_hz
+        if self.config.realtime_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, self.config.realtime_priority - 1)))
+            except (OSError, AttributeError) as exc:
+                logger.debug("%s: gripper thread SCHED_FIFO refused (%s)", self, exc)
+        while self._running:
+            g = self.gripper
+            if g is None:
+                return
+            try:
+                pos = g.get("POS")
+                obj = g.get("OBJ")
+            except (ConnectionError, RuntimeError) as exc:
+                if self._running:
+                    logger.error("%s: gripper link lost: %s", self, exc)
+                return
+            self._gripper_state = GripperState(
+                width=RobotiqGripper.position_to_width(pos),
+                is_open=self._gripper_open_cmd,
+                object_detected=obj in (1, 2),
+            )
+            time.sleep(period)
+
+    # ---- commands -----------------------------------------------------------------------------------------
+    def _check_can_command(self) -> None:
+        self._check_link()
+        st = self._state
+        if st is not None and st.is_fault:
+            raise RobotFaultError(
+                f"{self}: the arm is in a {'protective' if st.protective_stop else 'emergency'} stop; "
+                "nothing sent. Inspect the cause; unlock only by an explicit operator command "
+                "(UR3.unlock_protective_stop())"
+            )
+        if not self._program_active:
+            if self._stopped_by_user and self.config.autostart_program:
+                logger.info("%s: restarting the control program after stop()", self)
+                self.start_program()
+                return
+            reason = self.program_end_reason or "not started"
+            raise RobotFaultError(f"{self}: control program not running ({reason}); call start_program()")
+
+    def _store_target(self, q: NDArray[np.float64], t_call: float) -> None:
+        target = self.check_joint_target(q)
+        if self.config.check_speed:
+            ref = (
+                self._last_target
+                if self._last_target is not None
+                else (self._state.q if self._state else None)
+            )
+            if ref is not None:
+                implied = np.abs(target - ref) / self.period
+                vmax = UR3_VELOCITY_LIMITS
+                if np.any(implied > vmax):
+                    j = int(np.argmax(implied / vmax))
+                    raise RobotCommandError(
+                        f"{self}: target implies joint {j} speed {implied[j]:.3f} rad/s over its limit "
+                        f"{vmax[j]:.3f} within one {self.period * 1000:.0f} ms period; nothing sent"
+                    )
+        with self._cond:
+            if self._mode == ControlMode.FREEDRIVE:
+                raise RobotCommandError(
+                    f"{self}: in freedrive; call freedrive(False) before streaming targets"
+                )
+            self._mode = ControlMode.SERVOJ
+            self._values = tuple(float(v) for v in target)
+            self._target_time = t_call
+            self._target_sent = False
+            self._last_target = target
+
+    def servo_joints(self, q: NDArray[np.float64]) -> None:
+        """Set the joint setpoint ``(6,)`` rad that the servo thread streams from the next frame on.
+
+        Raises:
+            RobotCommandError: wrong shape, NaN, outside limits, or (``check_speed``) too fast; nothing sent.
+            RobotFaultError: protective/emergency stop, or the control program is not running.
+            DeviceNotConnectedError: not connected or the link was lost.
+        """
+        t_call = time.monotonic()
+        self._check_can_command()
+        self._store_target(np.asarray(q, dtype=np.float64), t_call)
+
+    def speed_joints(self, qd: NDArray[np.float64]) -> None:
+        """Stream joint speeds ``(6,)`` rad/s (speedj, ramped at ``speedj_acceleration``) until the next
+        command.
+
+        Raises:
+            RobotCommandError: wrong shape, NaN or over the speed limits; nothing sent.
+        """
+        arr = np.asarray(qd, dtype=np.float64)
+        if arr.shape != (6,) or not np.all(np.isfinite(arr)):
+            raise RobotCommandError(f"{self}: joint speeds must be 6 finite values, got {arr.tolist()}")
+        bad = np.nonzero(np.abs(arr) > UR3_VELOCITY_LIMITS)[0]
+        if bad.size:
+            j = int(bad[0])
+            raise RobotCommandError(
+                f"{self}: joint {j} speed {arr[j]:.3f} rad/s over its limit {UR3_VELOCITY_LIMITS[j]:.3f}"
+            )
+        self._check_can_command()
+        with self._cond:
+            if self._mode == ControlMode.FREEDRIVE:
+                raise RobotCommandError(f"{self}: in freedrive; call freedrive(False) first")
+            self._mode = ControlMode.SPEEDJ
+            self._values = tuple(float(v) for v in arr)
+            self._target_time = time.monotonic()
+            self._target_sent = False
+            self._last_target = None
+
+    def hold(self) -> None:
+        """Stop streaming new targets: the program holds the last setpoint (keepalive continues)."""
+        self._check_link()
+        with self._cond:
+            if self._mode != ControlMode.FREEDRIVE:
+                self._mode = ControlMode.IDLE
+                self._last_target = None
+
+    def freedrive(self, on: bool) -> None:
+        """Enter/leave freedrive through the control program (the operator can move the arm by hand).
+
+        Raises:
+            RobotFaultError / DeviceNotConnectedError: as for :meth:`servo_joints`.
+        """
+        self._check_can_command()
+        with self._cond:
+            if on:
+                self._mode = ControlMode.FREEDRIVE
+                self._freedrive_action = FreedriveAction.START
+            elif self._mode == ControlMode.FREEDRIVE:
+                self._freedrive_action = FreedriveAction.STOP
+                self._last_target = None
+        if not on:
+            # deliver the STOP action, then idle
+            deadline = time.monotonic() + 20 * self.period
+            while time.monotonic() < deadline:
+                with self._cond:
+                    if self._freedrive_action == FreedriveAction.NOOP:
+                        self._mode = ControlMode.IDLE
+                        break
+                time.sleep(self.period / 2)
+
+    @property
+    def in_freedrive(self) -> bool:
+        """Freedrive was requested and not ended."""
+        return self._mode == ControlMode.FREEDRIVE
+
+    def set_servo_callback(self, callback: ServoCallback | None) -> None:
+        """Run ``callback(state) -> q or None`` in the servo thread on every frame (None removes it).
+
+        The returned target is validated like :meth:`servo_joints` and sent in the same cycle, so a planner
+        that runs here answers each frame with zero added latency. It must return within a fraction of a
+        period;
+        an exception removes the callback and the arm holds the last target.
+        """
+        if callback is not None and not callable(callback):
+            raise TypeError(f"servo callback must be callable, got {type(callback).__name__}")
+        self._callback = callback
+
+    def set_gripper(self, open_: bool, *, width: float | None = None, force: float | None = None) -> None:
+        """Open/close the Robotiq (non-blocking). ``width`` in metres (0 … 0.085), ``force`` in newtons (20 …
+        235).
+
+        Raises:
+            ValueError: width or force out of range (nothing sent).
+            DeviceNotConnectedError: no gripper connected.
+        """
+        self._check_link()
+        if self.gripper is None:
+            raise DeviceNotConnectedError(f"{self}: no gripper connected (UR3Config.gripper is False)")
+        pos = RobotiqGripper.width_to_position(width) if width is not None else (0 if open_ else 255)
+        force_reg = (
+            RobotiqGripper.force_to_register(force) if force is not None else self.config.gripper_force
+        )
+        self.gripper.move(pos, self.config.gripper_speed, force_reg)
+        self._gripper_open_cmd = bool(open_)
+        self._gripper_state = dataclasses.replace(self._gripper_state, is_open=bool(open_))
+
+    def stop(self) -> None:
+        """Brake the arm (stopj) and end the control program. The next :meth:`servo_joints` restarts it.
+
+        If the control program is not running, a one-line ``stopj`` program is sent instead, which also stops
+        whatever other program runs on the controller.
+        """
+        self._check_link()
+        if not self._program_active:
+            if self.secondary is not None:
+                a = self.config.stop_acceleration
+                self.secondary.send_script(f"def metadp_stop():\n  stopj({a:.3f})\nend\n")
+            return
+        with self._cond:
+            self._mode = ControlMode.STOPPED
+        deadline = time.monotonic() + 1.0
+        while self._program_active and time.monotonic() < deadline:
+            time.sleep(self.period)
+        with self._cond:
+            self._stopped_by_user = True
+            self._mode = ControlMode.IDLE
+            self._last_target = None
+
+    def unlock_protective_stop(self) -> None:
+        """Unlock a protective stop through the dashboard. For an explicit operator command only.
+
+        Raises:
+            DashboardError: the controller refused (e.g. too soon after the stop).
+        """
+        self._check_link()
+        if self.dashboard is None:
+            raise DeviceNotConnectedError(f"{self}: dashboard not connected")
+        logger.warning("%s: unlocking a protective stop on operator request", self)
+        self.dashboard.unlock_protective_stop()

@@ -1,0 +1,343 @@
+"""The all-in-one run on the twin: every node in one process, each with its own loopback Zenoh session.
+
+::
+
+    results = run_twin(TwinRunConfig(robot="sim-ur3", episodes=2, seed=0))
+
+The twin (world, robot, cameras, task) lives in this process; its PyBullet client is shared by the driver's
+servo loop, the camera node and the success oracle under one lock. The nodes talk only over Zenoh
+(peers on ``tcp/127.0.0.1:<free port>``, scouting off), exactly as they do when started separately.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from metadp_deploy.motion import ArmKinematics, PandaKinematics, URKinematics
+from metadp_deploy.robots.base import Robot
+from metadp_deploy.runtime.driver import DriverConfig, DriverCore
+from metadp_deploy.runtime.episode import EpisodeConfig, EpisodeResult, EpisodeRunner, StepLog
+from metadp_deploy.runtime.messages import CameraFrame, Keys
+from metadp_deploy.runtime.nodes import CameraNode, ControllerNode, DriverNode, PolicyNode, Predictor
+from metadp_deploy.runtime.safety import SafetyConfig
+from metadp_deploy.runtime.session import SessionConfig, free_port, open_session
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["TwinCameraSource", "TwinRunConfig", "kinematics_for_robot", "run_twin", "twin_nodes"]
+
+DEFAULT_TASK = {"sim-ur3": "peg-insertion", "sim-panda": "square-peg"}
+
+
+@dataclasses.dataclass(frozen=True)
+class TwinRunConfig:
+    """Settings of an embedded twin run.
+
+    Attributes:
+        robot: ``"sim-ur3"`` or ``"sim-panda"``.
+        task: twin task (default: the robot's default task).
+        episodes: number of episodes (seeds ``seed .. seed + episodes - 1``).
+        seed: first scene seed.
+        policy: ``"metadp"`` (the checkpoint) or ``"expert"`` (the twin's scripted expert).
+        checkpoint: MetaDP checkpoint folder (default: the packaged default checkpoint).
+        device: torch device of the policy.
+        episode: episode settings.
+        camera_rate: frames per second of the twin cameras (they also capture on the policy's trigger).
+        realtime: pace the twin by the wall clock (default: lock-step, as fast as the CPU allows); the
+            emulator backend always runs in real time.
+        variation: task variation.
+        backend: for ``sim-ur3``: ``"emulator"`` (the twin behind the UR controller emulator, driven by the
+            project's UR socket client, as a real UR3 is) or ``"direct"`` (the twin robot object, lock-step);
+            ``sim-panda`` is always direct. None: emulator for sim-ur3.
+    """
+
+    robot: str = "sim-ur3"
+    task: str | None = None
+    episodes: int = 1
+    seed: int = 0
+    policy: Literal["metadp", "expert"] = "metadp"
+    checkpoint: Path | None = None
+    device: str = "cpu"
+    episode: EpisodeConfig = dataclasses.field(default_factory=EpisodeConfig)
+    driver: DriverConfig | None = None
+    camera_rate: float = 1.0
+    realtime: bool = False
+    variation: int = 0
+    backend: Literal["emulator", "direct"] | None = None
+
+
+class TwinCameraSource:
+    """A twin camera as a camera-node source (renders under the twin's lock)."""
+
+    def __init__(self, camera: Any, lock: Any, rng: np.random.Generator) -> None:
+        self.camera = camera
+        self.name: str = camera.name
+        self._lock = lock
+        self._rng = rng
+
+    def capture(self) -> CameraFrame:
+        with self._lock:
+            f = self.camera.render(self._rng)
+        return CameraFrame(
+            camera=self.name,
+            rgb=np.ascontiguousarray(f.rgb),
+            depth=np.ascontiguousarray(f.depth_mm),
+            depth_scale=0.001,
+            K=np.asarray(f.K, dtype=np.float64),
+            T_world_cam=np.asarray(f.T_world_cam, dtype=np.float64),
+            t_capture=time.time(),
+        )
+
+
+def kinematics_for_robot(robot: Robot) -> ArmKinematics:
+    """Kinematics of a connected robot: its model's solver, tool transform fitted to the reported TCP pose."""
+    state = robot.read_state()
+    kin: ArmKinematics
+    if robot.name in ("ur3", "ur3e"):
+        lo, hi = robot.joint_limits
+        kin = URKinematics(robot.name, lower=lo, upper=hi)
+    elif robot.name == "panda":
+        lo, hi = robot.joint_limits
+        kin = PandaKinematics(lower=lo, upper=hi)
+    else:
+        raise ValueError(f"robot: no kinematics for model {robot.name!r} (expected ur3, ur3e or panda)")
+    return kin.with_tcp_from_state(state.q, state.tcp_pose)
+
+
+@dataclasses.dataclass
+class TwinNodes:
+    """Everything :func:`twin_nodes` started (close with :meth:`close`)."""
+
+    env: Any
+    lock: Any
+    core: DriverCore
+    driver: DriverNode
+    camera: CameraNode
+    policy: PolicyNode
+    controller: ControllerNode
+    predictor: Predictor
+    keys: Keys
+    emulator: Any = None
+    client: Robot | None = None
+
+    def close(self) -> None:
+        for node in (self.controller, self.policy, self.camera, self.driver):
+            with contextlib.suppress(Exception):
+                node.close()
+        if self.client is not None:
+            with contextlib.suppress(Exception):
+                self.client.disconnect()
+        if self.emulator is not None:
+            with contextlib.suppress(Exception):
+                self.emulator.close()
+        with contextlib.suppress(Exception):
+            self.env.close()
+
+    def reset(self, seed: int, variation: int = 0) -> tuple[str, ...]:
+        """New scene; the driver re-reads the robot and the expert (if any) restarts.
+
+        Behind the emulator the arm first drives home through the UR client (as an operator's reset would),
+        then the scene's objects are re-placed.
+        """
+        if self.emulator is not None:
+            self.core.move_joints(self.env.task.home)
+            with self.lock:
+                self.env.task.reset(seed, variation)
+                instructions: tuple[str, ...] = self.env.task.instructions
+            self.core.resync()
+        else:
+            with self.lock:
+                instructions = self.env.reset(seed, variation)
+                self.core.resync()
+        reset = getattr(self.predictor, "reset", None)
+        if callable(reset):
+            reset()
+        return instructions
+
+
+def _load_predictor(cfg: TwinRunConfig, env: Any, lock: Any) -> Predictor:
+    from metadp_deploy.runtime.predictor import ExpertPredictor, MetaDPPredictor
+
+    names = tuple(c.name for c in env.cameras)
+    if cfg.policy == "expert":
+        return ExpertPredictor(env.task, names, lock)
+    from metadp_deploy.policy.api import MetaDPPolicy
+
+    ckpt = cfg.checkpoint if cfg.checkpoint is not None else default_checkpoint()
+    policy = MetaDPPolicy.from_checkpoint(ckpt, device=cfg.device)
+    pred = MetaDPPredictor(policy)
+    missing = [n for n in pred.camera_names if n not in names]
+    if missing:
+        raise ValueError(f"checkpoint {ckpt}: it needs camera(s) {missing}, the twin rig has {list(names)}")
+    return pred
+
+
+def default_checkpoint() -> Path:
+    """The checkpoint shipped in the package (``metadp_deploy/assets/default_checkpoint``)."""
+    path = Path(__file__).resolve().parent.parent / "assets" / "default_checkpoint"
+    if not path.is_dir():
+        raise FileNotFoundError(
+            f"the default checkpoint is not installed at {path}; pass --checkpoint (or use --policy expert)"
+        )
+    return path
+
+
+def twin_nodes(cfg: TwinRunConfig, *, predictor: Predictor | None = None) -> TwinNodes:
+    """Build the twin and start the four nodes on a fresh loopback port (see the module docstring)."""
+    from metadp_deploy.sim.env import TwinEnv
+
+    task = cfg.task or DEFAULT_TASK.get(cfg.robot)
+    if task is None:
+        raise ValueError(f"robot: expected 'sim-ur3' or 'sim-panda', got {cfg.robot!r}")
+    backend = cfg.backend or ("emulator" if cfg.robot == "sim-ur3" else "direct")
+    if backend == "emulator" and cfg.robot != "sim-ur3":
+        raise ValueError(f"backend: the UR emulator drives sim-ur3 only, got robot {cfg.robot!r}")
+    env = TwinEnv(task, robot=cfg.robot, realtime=cfg.realtime)
+    lock = threading.RLock()
+    sessions: list[Any] = []
+    emulator: Any = None
+    client: Robot | None = None
+    try:
+        if backend == "emulator":
+            emulator, client = _start_emulator(env, lock, cfg)
+            robot: Robot = client
+            robot_lock: Any = None  # the emulator steps the world under ``lock`` on its own clock
+        else:
+            env.reset(cfg.seed, cfg.variation)
+            with lock:
+                env.robot.wait_state()
+            robot, robot_lock = env.robot, lock
+        pred = predictor if predictor is not None else _load_predictor(cfg, env, lock)
+        kin = kinematics_for_robot(robot)
+        # All nodes share one process (and its GIL) with the physics and the network: a heartbeat can be
+        # late under CPU load without any node having failed, so the embedded run's watchdog is lenient.
+        dcfg = cfg.driver or DriverConfig(
+            safety=SafetyConfig(watchdog_timeout=2.0), pace_idle=backend == "direct" and not cfg.realtime
+        )
+        core = DriverCore(robot, kin, dcfg, robot_lock=robot_lock)
+        ports = tuple(free_port() for _ in range(4))
+        keys = Keys()
+        sess = [open_session(SessionConfig.mesh(ports[i], ports[:i])) for i in range(4)]
+        sessions.extend(sess)
+        driver = DriverNode(sess[0], core, keys=keys)
+        rng = np.random.default_rng(cfg.seed)
+        sources = [TwinCameraSource(c, lock, rng) for c in env.cameras]
+        camera = CameraNode(sess[1], sources, cfg.camera_rate, trigger=True, keys=keys)
+        policy = PolicyNode(sess[2], pred, keys=keys)
+        controller = ControllerNode(sess[3], keys=keys)
+        sessions.clear()
+    except BaseException:
+        for s in sessions:
+            s.close()
+        if client is not None:
+            client.disconnect()
+        if emulator is not None:
+            emulator.close()
+        env.close()
+        raise
+    nodes = TwinNodes(env, lock, core, driver, camera, policy, controller, pred, keys, emulator, client)
+    deadline = time.monotonic() + 10.0
+    while core.watchdog.expired() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if core.watchdog.expired():
+        nodes.close()
+        raise RuntimeError(f"nodes did not come up: {core.watchdog.expired()}")
+    return nodes
+
+
+def _start_emulator(env: Any, lock: Any, cfg: TwinRunConfig) -> tuple[Any, Robot]:
+    """The twin's UR3 behind the UR controller emulator (loopback, free ports) and a connected UR3 client."""
+    from metadp_deploy.robots.ur import UR3, UR3Config
+    from metadp_deploy.sim.ur_emulator.emulator import EmulatorConfig, EmulatorPorts, UREmulator
+    from metadp_deploy.sim.ur_emulator.plants import TwinPlant
+
+    with lock:
+        env.task.reset(cfg.seed, cfg.variation)
+    emulator = UREmulator(
+        EmulatorConfig(ports=EmulatorPorts.free()), plant=TwinPlant(env.robot.plant, lock=lock)
+    )
+    emulator.start()
+    ports = emulator.ports
+    try:
+        client = UR3(
+            UR3Config(
+                host="127.0.0.1",
+                realtime_port=ports.realtime,
+                primary_port=ports.primary,
+                secondary_port=ports.secondary,
+                dashboard_port=ports.dashboard,
+                gripper_port=ports.robotiq,
+                # Camera renders hold the twin's lock and pause the emulator's clock for tens of ms: allow
+                # late frames, and the longest read timeout the control program accepts.
+                stale_periods=60.0,
+                read_timeout_ms=200,
+            )
+        )
+        client.connect()
+    except BaseException:
+        emulator.close()
+        raise
+    return emulator, client
+
+
+def run_twin(
+    cfg: TwinRunConfig,
+    *,
+    predictor: Predictor | None = None,
+    on_episode: Callable[[EpisodeResult], None] | None = None,
+    on_step: Callable[[StepLog], None] | None = None,
+    recorder: Any = None,
+) -> list[EpisodeResult]:
+    """Run ``cfg.episodes`` seeded episodes on the twin through the nodes; returns their results.
+
+    ``recorder`` (a :class:`~metadp_deploy.runtime.recording.RerunRecorder`) is attached to the controller's
+    session and records everything the nodes exchange.
+    """
+    nodes = twin_nodes(cfg, predictor=predictor)
+    results: list[EpisodeResult] = []
+    if recorder is not None:
+        recorder.attach(nodes.controller.session, nodes.keys)
+    try:
+        for i in range(cfg.episodes):
+            seed = cfg.seed + i
+            instructions = nodes.reset(seed, cfg.variation)
+            task = nodes.env.task
+
+            def success(t: Any = task) -> bool:
+                with nodes.lock:
+                    return bool(t.success())
+
+            runner = EpisodeRunner(
+                nodes.controller,
+                task.stage_label,
+                instructions[0],
+                success=success,
+                config=dataclasses.replace(cfg.episode, max_keyposes=min(cfg.episode.max_keyposes, 25)),
+                on_step=on_step,
+            )
+            res = runner.run(seed)
+            results.append(res)
+            if on_episode is not None:
+                on_episode(res)
+    finally:
+        nodes.close()
+    return results
+
+
+@contextlib.contextmanager
+def started_twin(cfg: TwinRunConfig, *, predictor: Predictor | None = None) -> Iterator[TwinNodes]:
+    """Context manager over :func:`twin_nodes`."""
+    nodes = twin_nodes(cfg, predictor=predictor)
+    try:
+        yield nodes
+    finally:
+        nodes.close()

@@ -1,0 +1,213 @@
+"""The episode runner: meta-label schedule, keypose loop, stop on success or after ``max_keyposes``.
+
+Each step: read the robot state, ask the policy node for the next keypose with the stage's meta label, send
+it to the driver, wait until it arrived (or was refused / the arm holds), log the timings, then ask the
+success oracle (the twin's; a real robot has none and runs to ``max_keyposes`` or a stop).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from metadp_deploy.runtime.messages import PredictRequest
+from metadp_deploy.runtime.nodes import ControllerNode, PredictionError
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["EpisodeConfig", "EpisodeResult", "EpisodeRunner", "StepLog"]
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeConfig:
+    """Episode settings.
+
+    Attributes:
+        max_keyposes: stop after this many keyposes (the paper's evaluation uses 25).
+        steps: denoising steps (0: the checkpoint's default).
+        predict_timeout: longest wait for the policy, s.
+        motion_timeout: longest wait for a motion (including the gripper), s.
+        max_frame_age: frames older than this are not used by the policy, s.
+    """
+
+    max_keyposes: int = 25
+    steps: int = 0
+    predict_timeout: float = 120.0
+    motion_timeout: float = 60.0
+    max_frame_age: float = 2.0
+
+
+@dataclasses.dataclass
+class StepLog:
+    """One keypose step. Times in seconds, errors in metres / radians."""
+
+    step: int
+    meta_label: str
+    status: str
+    reason: str = ""
+    frame_age: float = 0.0
+    pointmap_time: float = 0.0
+    policy_time: float = 0.0
+    predict_rtt: float = 0.0
+    plan_time: float = 0.0
+    motion_time: float = 0.0
+    position_error: float = 0.0
+    orientation_error: float = 0.0
+    target: list[float] = dataclasses.field(default_factory=list)
+    gripper_open: bool = True
+
+
+@dataclasses.dataclass
+class EpisodeResult:
+    """What an episode did."""
+
+    seed: int
+    success: bool
+    steps: int
+    logs: list[StepLog]
+    error: str | None = None
+    duration: float = 0.0
+
+    def latencies(self) -> dict[str, float]:
+        """Median per-stage latencies over the steps, seconds."""
+        out: dict[str, float] = {}
+        for key in ("frame_age", "pointmap_time", "policy_time", "predict_rtt", "plan_time", "motion_time"):
+            vals = [getattr(s, key) for s in self.logs if s.status == "arrived" or key != "motion_time"]
+            out[key] = float(np.median(vals)) if vals else 0.0
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "seed": self.seed,
+            "success": self.success,
+            "steps": self.steps,
+            "error": self.error,
+            "duration": self.duration,
+            "latencies": self.latencies(),
+            "log": [dataclasses.asdict(s) for s in self.logs],
+        }
+
+
+class EpisodeRunner:
+    """Runs episodes through a :class:`ControllerNode`.
+
+    Args:
+        controller: the controller node (talks to the policy and driver nodes).
+        label_at: meta label of stage ``n`` (the task's schedule; cyclic schedules repeat).
+        instruction: the language goal.
+        success: the success oracle (None: no oracle, run to ``max_keyposes``).
+        config: episode settings.
+        on_step: called after each step (e.g. to record it).
+    """
+
+    def __init__(
+        self,
+        controller: ControllerNode,
+        label_at: Callable[[int], str],
+        instruction: str,
+        *,
+        success: Callable[[], bool] | None = None,
+        config: EpisodeConfig | None = None,
+        on_step: Callable[[StepLog], None] | None = None,
+    ) -> None:
+        self.controller = controller
+        self.label_at = label_at
+        self.instruction = instruction
+        self.success = success
+        self.config = config or EpisodeConfig()
+        self.on_step = on_step
+
+    def run(self, seed: int) -> EpisodeResult:
+        """One episode (the scene must have been reset). Never raises for policy/motion failures."""
+        cfg = self.config
+        ctl = self.controller
+        ctl.drain_statuses()
+        logs: list[StepLog] = []
+        t_start = time.monotonic()
+        error: str | None = None
+        success = False
+        t_arrived = time.time()
+        stage = 0  # advances when a keypose is reached (a refused one is retried with the same label)
+        for step in range(cfg.max_keyposes):
+            label = self.label_at(stage)
+            try:
+                state = ctl.wait_state(newer_than=t_arrived, timeout=5.0)
+                req = PredictRequest(
+                    meta_label=label,
+                    instruction=self.instruction,
+                    ee_pose=state.tcp_pose.copy(),
+                    ee_open=1.0 if state.gripper_open else 0.0,
+                    steps=cfg.steps,
+                    seed=seed * 1000 + step,
+                    max_frame_age=cfg.max_frame_age,
+                )
+                t0 = time.perf_counter()
+                reply = ctl.predict(req, timeout=cfg.predict_timeout)
+                rtt = time.perf_counter() - t0
+            except (PredictionError, TimeoutError) as exc:
+                error = f"step {step}: {exc}"
+                logger.warning("episode %d: %s", seed, error)
+                logs.append(StepLog(step=step, meta_label=label, status="no_keypose", reason=str(exc)))
+                break
+            tid = ctl.send_target(reply.pose, reply.gripper_open)
+            log = StepLog(
+                step=step,
+                meta_label=label,
+                status="sent",
+                frame_age=reply.frame_age,
+                pointmap_time=reply.pointmap_time,
+                policy_time=reply.policy_time,
+                predict_rtt=rtt,
+                target=reply.pose.tolist(),
+                gripper_open=reply.gripper_open,
+            )
+            try:
+                st = ctl.wait_status(tid, {"arrived"}, timeout=cfg.motion_timeout)
+            except TimeoutError as exc:
+                log.status, log.reason = "timeout", str(exc)
+                logs.append(log)
+                error = f"step {step}: {exc}"
+                break
+            log.status = st.state
+            log.reason = st.reason
+            log.plan_time = st.plan_time
+            log.motion_time = st.motion_time
+            log.position_error = float(st.pose_error[0])
+            log.orientation_error = float(st.pose_error[1])
+            t_arrived = time.time()
+            if st.state == "arrived":
+                stage += 1
+            logs.append(log)
+            if self.on_step is not None:
+                self.on_step(log)
+            logger.info(
+                "episode %d step %d [%s]: %s%s (policy %.0f ms, plan %.1f ms, motion %.2f s, error %.1f mm)",
+                seed,
+                step,
+                label,
+                st.state,
+                f" ({st.reason})" if st.reason else "",
+                1e3 * reply.policy_time,
+                1e3 * st.plan_time,
+                st.motion_time,
+                1e3 * log.position_error,
+            )
+            if st.state in ("holding", "estopped"):
+                error = f"step {step}: arm holds: {st.reason}"
+                break
+            if self.success is not None and self.success():
+                success = True
+                break
+        return EpisodeResult(
+            seed=seed,
+            success=success,
+            steps=len(logs),
+            logs=logs,
+            error=error,
+            duration=time.monotonic() - t_start,
+        )

@@ -1,0 +1,559 @@
+"""The runtime's Zenoh nodes: camera, policy, driver and controller (the episode runner's side).
+
+Each node owns one Zenoh session (see :mod:`metadp_deploy.runtime.session`), publishes a :class:`Heartbeat`
+every ``heartbeat_period`` seconds and declares a liveliness token ``{ns}/alive/{role}``. Subscribers use
+callbacks that only validate (:class:`~metadp_deploy.runtime.messages.Receiver`) and hand off to a queue;
+every Zenoh call (``put``, ``reply``, ``get``) happens on the node's own threads, never inside a callback.
+
+The servo loop never crosses Zenoh: the driver node receives keypose targets and runs
+:class:`~metadp_deploy.runtime.driver.DriverCore` next to the robot.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from metadp_deploy.robots.base import RobotState
+from metadp_deploy.runtime.driver import DriverCore
+from metadp_deploy.runtime.messages import (
+    CameraFrame,
+    CaptureTrigger,
+    EStop,
+    Heartbeat,
+    Keys,
+    MessageError,
+    MotionStatus,
+    MotionTarget,
+    PredictReply,
+    PredictRequest,
+    Receiver,
+    RobotStateMsg,
+    Sequencer,
+    decode,
+)
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "CameraNode",
+    "CameraSource",
+    "ControllerNode",
+    "DriverNode",
+    "Node",
+    "PolicyNode",
+    "PredictionError",
+    "Predictor",
+]
+
+
+class PredictionError(RuntimeError):
+    """The policy node could not answer (no fresh frames, the model failed, timeout)."""
+
+
+class Node:
+    """Common part of every node: session, sequencer, heartbeat thread and liveliness token.
+
+    Args:
+        role: ``"camera"``, ``"policy"``, ``"driver"`` or ``"controller"`` (the heartbeat key and sender
+        name).
+        session: an open Zenoh session (the node closes it in :meth:`close` when ``owns_session``).
+        keys: key expressions of the deployment.
+        heartbeat_period: seconds between heartbeats.
+    """
+
+    def __init__(
+        self,
+        role: str,
+        session: Any,
+        keys: Keys | None = None,
+        *,
+        heartbeat_period: float = 0.1,
+        owns_session: bool = True,
+    ) -> None:
+        import zenoh
+
+        self._zenoh = zenoh
+        self.role = role
+        self.session = session
+        self.keys = keys or Keys()
+        self.seq = Sequencer(role)
+        self.heartbeat_period = heartbeat_period
+        self._owns_session = owns_session
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._hb_pub = session.declare_publisher(
+            self.keys.heartbeat(role), priority=zenoh.Priority.INTERACTIVE_HIGH, express=True
+        )
+        self._token = session.liveliness().declare_token(self.keys.alive(role))
+        self.heartbeats_enabled = True
+        self._spawn(self._heartbeat_loop, f"{role}-heartbeat")
+
+    def _spawn(self, fn: Callable[[], None], name: str) -> None:
+        t = threading.Thread(target=fn, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _heartbeat_loop(self) -> None:
+        while not self._stop.wait(self.heartbeat_period):
+            if self.heartbeats_enabled:
+                with contextlib.suppress(Exception):
+                    self._hb_pub.put(self.seq.encode(Heartbeat(role=self.role)))
+
+    def close(self) -> None:
+        """Stop the node's threads and (if it owns it) close the session."""
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        self._threads.clear()
+        if self._owns_session:
+            with contextlib.suppress(Exception):
+                self.session.close()
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---- camera ----------------------------------------------------------------------------------------------
+
+
+class CameraSource(Protocol):
+    """Where a camera node gets its frames (a RealSense, a twin camera, a recording)."""
+
+    name: str
+
+    def capture(self) -> CameraFrame:
+        """One frame (envelope fields are filled by the node)."""
+        ...
+
+
+class CameraNode(Node):
+    """Publishes frames of its sources at ``rate_hz`` on ``{ns}/camera/{name}/frame``.
+
+    Args:
+        sources: the cameras.
+        rate_hz: frames per second per camera.
+        trigger: also capture at once when a :class:`CaptureTrigger` arrives (from the policy node).
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        sources: Sequence[CameraSource],
+        rate_hz: float = 10.0,
+        *,
+        trigger: bool = False,
+        **kw: Any,
+    ) -> None:
+        super().__init__("camera", session, **kw)
+        if not sources:
+            raise ValueError("sources: a camera node needs at least one camera")
+        self.sources = list(sources)
+        self.rate_hz = rate_hz
+        z = self._zenoh
+        self._pubs = {
+            s.name: session.declare_publisher(
+                self.keys.camera(s.name),
+                congestion_control=z.CongestionControl.DROP,
+                priority=z.Priority.DATA,
+            )
+            for s in self.sources
+        }
+        self.frames_sent = 0
+        self.capture_errors = 0
+        self._trigger = threading.Event()
+        self.triggers = Receiver(CaptureTrigger, allowed_senders={"policy"}, max_age=1.0)
+        self._trigger_sub = (
+            session.declare_subscriber(self.keys.trigger, self._on_trigger) if trigger else None
+        )
+        self._spawn(self._loop, "camera-capture")
+
+    def _on_trigger(self, sample: Any) -> None:
+        if self.triggers.accept(sample.payload.to_bytes()) is not None:
+            self._trigger.set()
+
+    def _loop(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            for src in self.sources:
+                try:
+                    frame = src.capture()
+                    self._pubs[src.name].put(self.seq.encode(frame))
+                    self.frames_sent += 1
+                except Exception:
+                    self.capture_errors += 1
+                    logger.exception("camera %s: capture failed", src.name)
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < 0:
+                next_t = time.monotonic()
+                continue
+            self._trigger.wait(delay)
+            if self._trigger.is_set():
+                self._trigger.clear()
+                next_t = time.monotonic()
+
+
+# ---- policy ----------------------------------------------------------------------------------------------
+
+
+class Predictor(Protocol):
+    """What the policy node calls: frames by camera name + the request → keypose and timings."""
+
+    camera_names: tuple[str, ...]
+
+    def __call__(
+        self, frames: dict[str, CameraFrame], request: PredictRequest
+    ) -> tuple[NDArray[np.float64], bool, float, float]:
+        """Returns ``(pose (7,), gripper_open, pointmap_time_s, policy_time_s)``."""
+        ...
+
+
+class PolicyNode(Node):
+    """Keeps the latest frame of each camera and answers ``{ns}/policy/predict`` queries.
+
+    A request is answered with frames captured at or after its ``stamp`` minus ``frame_slack`` (so the policy
+    sees the scene after the arm arrived); the node waits up to ``frame_timeout`` for them. Frames older than
+    the request's ``max_frame_age`` are never used.
+
+    Args:
+        predictor: the model adapter (e.g. :class:`~metadp_deploy.runtime.predictor.MetaDPPredictor`).
+        frame_timeout: longest wait for fresh frames, s.
+        frame_slack: a frame captured this long before the request still counts as fresh, s.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        predictor: Predictor,
+        *,
+        frame_timeout: float = 3.0,
+        frame_slack: float = 0.0,
+        **kw: Any,
+    ) -> None:
+        super().__init__("policy", session, **kw)
+        self.predictor = predictor
+        self.frame_timeout = frame_timeout
+        self.frame_slack = frame_slack
+        self.frames = Receiver(CameraFrame, allowed_senders={"camera"}, max_age=5.0)
+        self.requests = Receiver(PredictRequest, allowed_senders={"controller"}, max_age=2.0)
+        self._latest: dict[str, CameraFrame] = {}
+        self._cond = threading.Condition()
+        self._queries: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self.latencies: list[dict[str, float]] = []
+        z = self._zenoh
+        self._sub = session.declare_subscriber(self.keys.cameras, self._on_frame)
+        self._qbl = session.declare_queryable(self.keys.predict, self._on_query)
+        self._trigger_pub = session.declare_publisher(self.keys.trigger, priority=z.Priority.INTERACTIVE_HIGH)
+        self._spawn(self._worker, "policy-worker")
+
+    def _on_frame(self, sample: Any) -> None:
+        msg = self.frames.accept(sample.payload.to_bytes())
+        if msg is None:
+            return
+        with self._cond:
+            prev = self._latest.get(msg.camera)
+            if prev is None or msg.t_capture >= prev.t_capture:
+                self._latest[msg.camera] = msg
+            self._cond.notify_all()
+
+    def _on_query(self, query: Any) -> None:
+        self._queries.put(query)
+
+    def _fresh_frames(self, not_before: float, max_age: float, deadline: float) -> dict[str, CameraFrame]:
+        names = self.predictor.camera_names
+        with self._cond:
+            while True:
+                now = time.time()
+                got = {n: self._latest[n] for n in names if n in self._latest}
+                ok = len(got) == len(names) and all(
+                    f.t_capture >= not_before and now - f.t_capture <= max_age for f in got.values()
+                )
+                if ok:
+                    return got
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    missing = [n for n in names if n not in got or got[n].t_capture < not_before]
+                    raise PredictionError(
+                        f"no fresh frames from camera(s) {missing} within {self.frame_timeout} s"
+                    )
+                self._cond.wait(min(remaining, 0.05))
+
+    def _worker(self) -> None:
+        while not self._stop.is_set():
+            try:
+                query = self._queries.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                payload = query.payload
+                if payload is None:
+                    raise MessageError("decode", "empty predict request")
+                req = self.requests.check(payload.to_bytes())
+                self._trigger_pub.put(self.seq.encode(CaptureTrigger()))
+                t0 = time.time()
+                frames = self._fresh_frames(
+                    req.stamp - self.frame_slack, req.max_frame_age, time.monotonic() + self.frame_timeout
+                )
+                frame_age = time.time() - max(f.t_capture for f in frames.values())
+                pose, grip, t_pm, t_pol = self.predictor(frames, req)
+                reply = PredictReply(
+                    pose=np.asarray(pose, dtype=np.float64),
+                    gripper_open=bool(grip),
+                    frame_age=max(0.0, frame_age),
+                    pointmap_time=t_pm,
+                    policy_time=t_pol,
+                    frame_seqs=np.array([frames[n].seq for n in self.predictor.camera_names], dtype=np.int64),
+                )
+                self.latencies.append(
+                    {
+                        "wait": time.time() - t0 - t_pm - t_pol,
+                        "pointmap": t_pm,
+                        "policy": t_pol,
+                        "frame_age": frame_age,
+                    }
+                )
+                query.reply(self.keys.predict, self.seq.encode(reply))
+            except Exception as exc:
+                logger.warning("predict request failed: %s", exc)
+                with contextlib.suppress(Exception):
+                    query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+            finally:
+                del query
+
+
+# ---- driver ----------------------------------------------------------------------------------------------
+
+
+class DriverNode(Node):
+    """Receives targets, heartbeats and e-stops; runs the servo loop; publishes state and motion status.
+
+    Args:
+        core: the driver core (owns the robot).
+        estop_senders: names allowed to send e-stops (None: anyone who can reach the key).
+    """
+
+    def __init__(
+        self, session: Any, core: DriverCore, *, estop_senders: set[str] | None = None, **kw: Any
+    ) -> None:
+        super().__init__("driver", session, **kw)
+        self.core = core
+        safety = core.config.safety
+        z = self._zenoh
+        self.targets = Receiver(
+            MotionTarget, allowed_senders=set(safety.allowed_senders), max_age=safety.max_target_age
+        )
+        self.estops = Receiver(EStop, allowed_senders=estop_senders, max_age=5.0)
+        self.beats = Receiver(Heartbeat, max_age=safety.watchdog_timeout)
+        self._state_pub = session.declare_publisher(
+            self.keys.robot_state, congestion_control=z.CongestionControl.DROP
+        )
+        self._status_pub = session.declare_publisher(
+            self.keys.status,
+            priority=z.Priority.INTERACTIVE_HIGH,
+            congestion_control=z.CongestionControl.BLOCK,
+        )
+        self._status_q: queue.SimpleQueue[MotionStatus] = queue.SimpleQueue()
+        self._target_q: queue.SimpleQueue[MotionTarget] = queue.SimpleQueue()
+        core.on_status = self._status_q.put
+        core.on_state = self._publish_state
+        self._subs = [
+            session.declare_subscriber(self.keys.target, self._on_target),
+            session.declare_subscriber(self.keys.estop, self._on_estop),
+            session.declare_subscriber(self.keys.heartbeats, self._on_heartbeat),
+        ]
+        self._spawn(self._target_worker, "driver-targets")
+        self._spawn(self._status_worker, "driver-status")
+        core.start()
+
+    def _on_target(self, sample: Any) -> None:
+        try:
+            msg = self.targets.check(sample.payload.to_bytes())
+        except MessageError as exc:
+            logger.warning("dropped target message (%s): %s", exc.reason, exc)
+            return
+        self._target_q.put(msg)
+
+    def _on_estop(self, sample: Any) -> None:
+        msg = self.estops.accept(sample.payload.to_bytes())
+        if msg is None:
+            return
+        if msg.engage:
+            self.core.engage_estop(msg.reason or f"e-stop from {msg.sender}")
+        else:
+            self.core.release_estop()
+
+    def _on_heartbeat(self, sample: Any) -> None:
+        msg = self.beats.accept(sample.payload.to_bytes())
+        if msg is not None and msg.role == msg.sender:
+            self.core.heartbeat(msg.role)
+
+    def _target_worker(self) -> None:
+        while not self._stop.is_set():
+            try:
+                target = self._target_q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self.core.submit(target)
+
+    def _status_worker(self) -> None:
+        while not self._stop.is_set():
+            try:
+                status = self._status_q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            with contextlib.suppress(Exception):
+                self._status_pub.put(self.seq.encode(status))
+
+    def _publish_state(self, state: RobotState, mode: str) -> None:
+        msg = RobotStateMsg(
+            robot=self.core.robot.name,
+            q=np.asarray(state.q, dtype=np.float64),
+            qd=np.asarray(state.qd, dtype=np.float64),
+            tcp_pose=np.asarray(state.tcp_pose, dtype=np.float64),
+            gripper_open=bool(state.gripper.is_open),
+            gripper_width=float(min(max(state.gripper.width, 0.0), 1.0)),
+            fault=bool(state.is_fault),
+            mode=mode,
+        )
+        with contextlib.suppress(Exception):
+            self._state_pub.put(self.seq.encode(msg))
+
+    def close(self) -> None:
+        self.core.close()
+        super().close()
+
+
+# ---- controller ------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class StepTiming:
+    """Timings of one keypose step, seconds (the episode runner's log)."""
+
+    frame_age: float = 0.0
+    pointmap_time: float = 0.0
+    policy_time: float = 0.0
+    predict_rtt: float = 0.0
+    plan_time: float = 0.0
+    motion_time: float = 0.0
+    position_error: float = 0.0
+    orientation_error: float = 0.0
+
+
+class ControllerNode(Node):
+    """The only node that sends robot commands: asks the policy for keyposes and sends them to the driver."""
+
+    def __init__(self, session: Any, **kw: Any) -> None:
+        super().__init__("controller", session, **kw)
+        z = self._zenoh
+        self._target_pub = session.declare_publisher(
+            self.keys.target,
+            priority=z.Priority.INTERACTIVE_HIGH,
+            congestion_control=z.CongestionControl.BLOCK,
+        )
+        self._estop_pub = session.declare_publisher(self.keys.estop, priority=z.Priority.REAL_TIME)
+        self.statuses = Receiver(MotionStatus, allowed_senders={"driver"}, max_age=5.0)
+        self.states = Receiver(RobotStateMsg, allowed_senders={"driver"}, max_age=1.0)
+        self._status_q: queue.SimpleQueue[MotionStatus] = queue.SimpleQueue()
+        self._state: RobotStateMsg | None = None
+        self._state_cond = threading.Condition()
+        self._next_target = 0
+        self._subs = [
+            session.declare_subscriber(self.keys.status, self._on_status),
+            session.declare_subscriber(self.keys.robot_state, self._on_state),
+        ]
+
+    def _on_status(self, sample: Any) -> None:
+        msg = self.statuses.accept(sample.payload.to_bytes())
+        if msg is not None:
+            self._status_q.put(msg)
+
+    def _on_state(self, sample: Any) -> None:
+        msg = self.states.accept(sample.payload.to_bytes())
+        if msg is not None:
+            with self._state_cond:
+                self._state = msg
+                self._state_cond.notify_all()
+
+    def wait_state(self, *, newer_than: float = 0.0, timeout: float = 3.0) -> RobotStateMsg:
+        """The latest robot state stamped after ``newer_than`` (``time.time()``); raises TimeoutError."""
+        deadline = time.monotonic() + timeout
+        with self._state_cond:
+            while self._state is None or self._state.stamp <= newer_than:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(f"no robot state from the driver within {timeout} s")
+                self._state_cond.wait(remaining)
+            return self._state
+
+    def predict(self, request: PredictRequest, timeout: float = 30.0) -> PredictReply:
+        """Ask the policy node; raises PredictionError on an error reply or no reply within ``timeout``."""
+        payload = self.seq.encode(request)
+        replies = self.session.get(self.keys.predict, payload=payload, timeout=timeout)
+        errors = []
+        for r in replies:
+            if r.ok is not None:
+                try:
+                    msg: PredictReply = decode(r.ok.payload.to_bytes(), PredictReply)
+                except MessageError as exc:
+                    errors.append(f"invalid reply: {exc}")
+                    continue
+                if msg.sender != "policy":
+                    errors.append(f"reply from unexpected sender {msg.sender!r}")
+                    continue
+                return msg
+            errors.append(r.err.payload.to_bytes().decode("utf-8", "replace"))
+        raise PredictionError("; ".join(errors) or f"no reply from the policy within {timeout} s")
+
+    def send_target(
+        self, pose: NDArray[np.float64], gripper_open: bool, *, max_linear_velocity: float = 0.0
+    ) -> int:
+        """Publish a keypose target; returns its id."""
+        self._next_target += 1
+        msg = MotionTarget(
+            target_id=self._next_target,
+            pose=np.asarray(pose, dtype=np.float64),
+            gripper_open=bool(gripper_open),
+            max_linear_velocity=max_linear_velocity,
+        )
+        self._target_pub.put(self.seq.encode(msg))
+        return self._next_target
+
+    def wait_status(self, target_id: int, states: set[str], timeout: float) -> MotionStatus:
+        """First status of ``target_id`` in ``states`` (or ``refused``/``holding``/``estopped``)."""
+        deadline = time.monotonic() + timeout
+        terminal = states | {"refused", "holding", "estopped"}
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise TimeoutError(f"target {target_id}: no status in {sorted(states)} within {timeout} s")
+            try:
+                st = self._status_q.get(timeout=min(remaining, 0.1))
+            except queue.Empty:
+                continue
+            if st.target_id in (target_id, -1) and st.state in terminal:
+                return st
+
+    def estop(self, engage: bool = True, reason: str = "") -> None:
+        """Publish an e-stop (or its release)."""
+        self._estop_pub.put(self.seq.encode(EStop(engage=engage, reason=reason)))
+
+    def drain_statuses(self) -> None:
+        """Forget queued statuses (before a new episode)."""
+        with contextlib.suppress(queue.Empty):
+            while True:
+                self._status_q.get_nowait()

@@ -1,0 +1,850 @@
+"""The emulated UR controller: the control clock, motion semantics, safety, programs.
+
+One control thread runs at the controller rate (125 Hz for a CB3 version, 500 Hz for e-Series). Each cycle it
+advances the active motion (servoj, speedj, stopj, movej/movel, hold, freedrive), checks safety, commands the
+plant, steps it, and hands a realtime frame to the servers. URScript programs run in their own thread
+(:mod:`.urscript`); their motion calls block on the control clock, as on a real controller.
+
+**servoj** (UR semantics, modelled): ``servoj(q, t, lookahead_time=L, gain=G)`` makes ``q`` the servo target
+for the next ``t`` seconds and blocks for ``t`` (rounded to whole cycles, at least one). The commanded
+position
+follows a reference that moves linearly from the previous target to ``q`` over ``t``, through a second-order
+servo: ``q̈ = G·(r − q) − G·L·(q̇ − ṙ)``. So the gain is the P term (natural frequency √G) and the lookahead
+damps by projecting the position forward by velocity × L (damping ratio √G·L/2: 0.87 at UR's defaults
+G=300, L=0.1; 0.67 at G=2000, L=0.03; a low gain with a short lookahead rings, as UR warns).
+
+**Safety** (protective stop: safety mode PROTECTIVE_STOP, the program is stopped, the arm brakes at
+:data:`PROTECTIVE_STOP_DECEL`): a servoj/speedj setpoint that implies a joint speed over the limit (the jump
+from the previous target divided by ``t``), a target outside the joint limits, or a speed/move that would
+leave
+them. Only the dashboard's ``unlock protective stop`` clears it, and not before ``unlock_delay`` seconds.
+
+**Missed periods**: in a servoj stream, each cycle between the end of one call's commanded time and the next
+call is counted as missed (:attr:`ControllerStats.missed_servo_cycles`); a stream that simply ends is not.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import math
+import os
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from metadp_deploy.robots.ur._geometry import (
+    matrix_to_pose6,
+    matrix_to_quat,
+    pose6_to_matrix,
+    quat_to_matrix,
+    quat_to_rotvec,
+    rotvec_to_quat,
+)
+from metadp_deploy.robots.ur.constants import (
+    CB3_PERIOD,
+    E_SERIES_PERIOD,
+    UR3_DH_A,
+    UR3_DH_ALPHA,
+    UR3_DH_D,
+    ProgramState,
+    RobotMode,
+    SafetyMode,
+)
+from metadp_deploy.robots.ur.realtime import expected_frame_length
+from metadp_deploy.sim.ur_emulator import frames
+from metadp_deploy.sim.ur_emulator.plants import EmulatorPlant
+from metadp_deploy.sim.ur_emulator.urscript import (
+    Interpreter,
+    Program,
+    ProgramHalted,
+    ScriptRuntimeError,
+    ScriptSyntaxError,
+    parse_program,
+)
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["PROTECTIVE_STOP_DECEL", "Controller", "ControllerStats"]
+
+#: Joint deceleration of a protective stop, rad/s² (a category-2 stop that keeps power).
+PROTECTIVE_STOP_DECEL = 20.0
+#: Deceleration when a program ends while the arm moves, rad/s².
+PROGRAM_END_DECEL = 4.0
+#: Tolerance on speed limits before a protective stop (numerical round-off of fixed-point setpoints).
+SPEED_TOLERANCE = 1.02
+
+
+@dataclasses.dataclass
+class ControllerStats:
+    """Counters of the control clock (read with :meth:`Controller.stats`)."""
+
+    cycles: int = 0
+    overruns: int = 0
+    servo_cycles: int = 0
+    missed_servo_cycles: int = 0
+    servoj_calls: int = 0
+    programs_started: int = 0
+    protective_stops: int = 0
+
+
+# ---- motions -----------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class _Hold:
+    q: NDArray[np.float64]
+
+
+@dataclasses.dataclass
+class _Servo:
+    prev: NDArray[np.float64]
+    target: NDArray[np.float64]
+    t: float
+    lookahead: float
+    gain: float
+    registered_cycle: int = 0
+    cycles: int = 1
+    elapsed: float = 0.0
+
+
+@dataclasses.dataclass
+class _Speed:
+    qd: NDArray[np.float64]
+    a: float
+    until_cycle: int
+
+
+@dataclasses.dataclass
+class _Stop:
+    a: float
+
+
+@dataclasses.dataclass
+class _Traj:
+    samples: NDArray[np.float64]  # (n, 6), one per cycle
+    index: int = 0
+
+
+@dataclasses.dataclass
+class _Freedrive:
+    guide: NDArray[np.float64] | None = None
+
+
+_Motion = _Hold | _Servo | _Speed | _Stop | _Traj | _Freedrive
+
+
+def _trapezoid(
+    distance: float, v: float, a: float, period: float, duration: float = 0.0
+) -> NDArray[np.float64]:
+    """Samples of a rest-to-rest trapezoidal profile over ``distance`` at each cycle, normalised to [0, 1]."""
+    if distance <= 0:
+        return np.ones(1)
+    if duration > 0:
+        disc = (a * duration) ** 2 - 4 * a * distance
+        if disc >= 0:
+            v = (
+                min(v, (a * duration - math.sqrt(disc)) / 2)
+                if v > 0
+                else (a * duration - math.sqrt(disc)) / 2
+            )
+    t_acc = v / a
+    if v * t_acc >= distance:  # triangle
+        t_acc = math.sqrt(distance / a)
+        v = a * t_acc
+        total = 2 * t_acc
+    else:
+        total = 2 * t_acc + (distance - v * t_acc) / v
+    n = max(1, math.ceil(total / period))
+    ts = np.arange(1, n + 1) * period
+    s = np.where(
+        ts < t_acc,
+        0.5 * a * ts**2,
+        np.where(
+            ts < total - t_acc,
+            0.5 * a * t_acc**2 + v * (ts - t_acc),
+            distance - 0.5 * a * np.maximum(total - ts, 0.0) ** 2,
+        ),
+    )
+    return np.asarray(np.clip(s / distance, 0.0, 1.0), dtype=np.float64)
+
+
+class Controller:
+    """The controller core (see the module docstring).
+
+    Args:
+        plant: what it drives.
+        version: the advertised software version ``(major, minor)``; sets the control period (CB3 3.x: 8 ms,
+            e-Series 5.x: 2 ms) and the frame layout.
+        unlock_delay: seconds after a protective stop before ``unlock protective stop`` is accepted.
+        powered: start powered on with brakes released (RUNNING); else start in POWER_OFF.
+        spin_s: the control clock sleeps until this long before each deadline, then spins.
+        realtime_priority: SCHED_FIFO priority for the control clock thread (programs run one below; None: normal
+            scheduling). A real
+            controller is a real-time system; give the emulator a priority above the client's when measuring
+            the client's timing on a loaded machine.
+        allowed_hosts: hosts that programs may ``socket_open`` (None: any).
+    """
+
+    def __init__(
+        self,
+        plant: EmulatorPlant,
+        *,
+        version: tuple[int, int] = (3, 14),
+        unlock_delay: float = 5.0,
+        powered: bool = True,
+        spin_s: float = 0.0003,
+        allowed_hosts: frozenset[str] | None = None,
+        realtime_priority: int | None = None,
+    ) -> None:
+        if version[0] not in (3, 5):
+            raise ValueError(f"version: expected a CB3 (3.x) or e-Series (5.x) version, got {version}")
+        expected_frame_length(version)  # fails early for a version without a realtime layout
+        self.plant = plant
+        self.version = version
+        self.period = CB3_PERIOD if version[0] == 3 else E_SERIES_PERIOD
+        self.unlock_delay = float(unlock_delay)
+        self.spin_s = float(spin_s)
+        self.realtime_priority = realtime_priority
+        self.allowed_hosts = allowed_hosts
+        self._cond = threading.Condition(threading.RLock())
+        self._stats = ControllerStats()
+        self.robot_mode = RobotMode.RUNNING if powered else RobotMode.POWER_OFF
+        self.safety_mode = SafetyMode.NORMAL
+        self.program_state = ProgramState.STOPPED
+        self.program_name = ""
+        self.protective_stop_time = 0.0
+        self.protective_stop_reason = ""
+        with plant.lock:
+            q = plant.joint_positions()
+        self._q_cmd = q.copy()
+        self._qd_cmd = np.zeros(6)
+        self._qdd_cmd = np.zeros(6)
+        self._motion: _Motion = _Hold(q.copy())
+        self._cycle = 0
+        self._t0 = time.monotonic()
+        self._sample: frames.RealtimeSample | None = None
+        self.frame_listeners: list[Callable[[bytes], None]] = []
+        self.state_listeners: list[Callable[[bytes], None]] = []
+        self.text_listeners: list[Callable[[bytes], None]] = []
+        self.messages: collections.deque[str] = collections.deque(maxlen=200)
+        self._program: tuple[Interpreter, threading.Thread, threading.Event] | None = None
+        self._secondary: list[tuple[Interpreter, threading.Thread, threading.Event]] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._state_every = max(1, round(0.1 / self.period))
+
+    # ---- lifecycle ----------------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the control clock."""
+        if self._thread is not None:
+            raise RuntimeError("controller already started")
+        self._t0 = time.monotonic()
+        self._thread = threading.Thread(target=self._clock, name="ur-emulator-clock", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop programs and the clock. Safe to call twice."""
+        self.stop_program("emulator shutting down")
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    # ---- clock --------------------------------------------------------------------------------------------
+    def _clock(self) -> None:
+        if self.realtime_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+            except (OSError, AttributeError) as exc:
+                logger.warning("ur emulator: SCHED_FIFO %d refused (%s)", self.realtime_priority, exc)
+        deadline = time.monotonic() + self.period
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if deadline - now > self.spin_s:
+                time.sleep(deadline - now - self.spin_s)
+            while time.monotonic() < deadline:
+                pass
+            try:
+                frame, state_msg = self._cycle_once()
+            except Exception:  # keep the clock alive; a plant failure must not kill the controller silently
+                logger.exception("ur emulator: control cycle failed")
+                frame, state_msg = b"", None
+            for fn in list(self.frame_listeners):
+                fn(frame)
+            if state_msg is not None:
+                for fn in list(self.state_listeners):
+                    fn(state_msg)
+            deadline += self.period
+            now = time.monotonic()
+            if now > deadline + self.period:
+                skipped = math.floor((now - deadline) / self.period)
+                self._stats.overruns += skipped
+                deadline += skipped * self.period
+
+    def _cycle_once(self) -> tuple[bytes, bytes | None]:
+        with self._cond:
+            q_new, qd_new, qdd_new = self._advance()
+            lo, hi = self.plant.lower, self.plant.upper
+            vmax = self.plant.velocity_limits
+            if np.any(q_new < lo - 1e-9) or np.any(q_new > hi + 1e-9):
+                j = int(np.nonzero((q_new < lo - 1e-9) | (q_new > hi + 1e-9))[0][0])
+                self._protective_stop(f"joint {j} position {q_new[j]:.4f} rad outside its limits")
+                q_new, qd_new, qdd_new = self._q_cmd.copy(), np.zeros(6), np.zeros(6)
+            elif np.any(np.abs(qd_new) > vmax * SPEED_TOLERANCE):
+                j = int(np.argmax(np.abs(qd_new) / vmax))
+                self._protective_stop(f"joint {j} speed {qd_new[j]:.3f} rad/s over its limit {vmax[j]:.3f}")
+                q_new, qd_new, qdd_new = self._q_cmd.copy(), np.zeros(6), np.zeros(6)
+            with self.plant.lock:
+                self.plant.command(q_new, qd_new)
+                self.plant.step(self.period)
+                q_act = self.plant.joint_positions()
+                qd_act = self.plant.joint_velocities()
+                pose = self.plant.tcp_pose()
+                twist = self.plant.tcp_velocity()
+                t_target = self.plant.fk(q_new)
+            self._q_cmd, self._qd_cmd, self._qdd_cmd = q_new, qd_new, qdd_new
+            self._cycle += 1
+            self._stats.cycles += 1
+            self._cond.notify_all()
+            tool = np.concatenate([pose[:3], quat_to_rotvec(pose[3:])])
+            now = time.monotonic()
+            sample = frames.RealtimeSample(
+                time=now - self._t0,
+                q_target=q_new,
+                qd_target=qd_new,
+                qdd_target=qdd_new,
+                q_actual=q_act,
+                qd_actual=qd_act,
+                tool_vector_actual=tool,
+                tcp_speed_actual=twist,
+                tool_vector_target=matrix_to_pose6(t_target),
+                robot_mode=int(self.robot_mode),
+                safety_mode=int(self.safety_mode),
+                program_state=int(self.program_state),
+                joint_mode=253 if self.robot_mode == RobotMode.RUNNING else 236,
+                send_time=now,
+            )
+            self._sample = sample
+            frame = frames.build_realtime_frame(sample, self.version)
+            state_msg = self._state_message(sample) if self._cycle % self._state_every == 0 else None
+        return frame, state_msg
+
+    def _state_message(self, s: frames.RealtimeSample) -> bytes:
+        return frames.build_robot_state_message(
+            version=self.version,
+            timestamp_us=int(s.time * 1e6),
+            power_on=self.robot_mode >= RobotMode.POWER_ON,
+            protective_stopped=self.safety_mode == SafetyMode.PROTECTIVE_STOP,
+            emergency_stopped=False,
+            program_running=self.program_state == ProgramState.PLAYING,
+            robot_mode=int(self.robot_mode),
+            speed_scaling=1.0,
+            q_actual=s.q_actual,
+            q_target=s.q_target,
+            qd_actual=s.qd_actual,
+            tcp_pose=s.tool_vector_actual,
+            tcp_offset=np.zeros(6),
+            dh=(np.array(UR3_DH_D), np.array(UR3_DH_A), np.array(UR3_DH_ALPHA)),
+        )
+
+    def _advance(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Next commanded (q, qd, qdd) from the active motion. Called with the lock held."""
+        m = self._motion
+        dt = self.period
+        q, qd = self._q_cmd.copy(), self._qd_cmd.copy()
+        vmax = self.plant.velocity_limits
+        if self.robot_mode != RobotMode.RUNNING and not isinstance(m, _Hold):
+            m = self._motion = _Hold(q.copy())
+        if isinstance(m, _Servo):
+            self._stats.servo_cycles += 1
+            n_sub = max(1, math.ceil(dt / 0.002 - 1e-9))
+            h = dt / n_sub
+            qdd = np.zeros(6)
+            for _ in range(n_sub):
+                m.elapsed += h
+                frac = min(1.0, m.elapsed / m.t)
+                ref = m.prev + (m.target - m.prev) * frac
+                vref = (m.target - m.prev) / m.t if m.elapsed < m.t + 1e-12 else np.zeros(6)
+                qdd = m.gain * (ref - q) - m.gain * m.lookahead * (qd - vref)
+                qd = np.clip(qd + qdd * h, -vmax, vmax)  # the servo never commands more than the limit
+                q = q + qd * h
+            return q, qd, qdd
+        if isinstance(m, _Speed):
+            target = m.qd if self._cycle < m.until_cycle else np.zeros(6)
+            step = m.a * dt
+            qd_new = qd + np.clip(target - qd, -step, step)
+            q_new = q + 0.5 * (qd + qd_new) * dt
+            if self._cycle >= m.until_cycle and np.all(np.abs(qd_new) < 1e-9):
+                self._motion = _Hold(q_new.copy())
+            return q_new, qd_new, (qd_new - qd) / dt
+        if isinstance(m, _Stop):
+            step = m.a * dt
+            qd_new = qd - np.clip(qd, -step, step)
+            q_new = q + 0.5 * (qd + qd_new) * dt
+            if np.all(np.abs(qd_new) < 1e-12):
+                self._motion = _Hold(q_new.copy())
+            return q_new, qd_new, (qd_new - qd) / dt
+        if isinstance(m, _Traj):
+            nxt = m.samples[min(m.index, len(m.samples) - 1)]
+            m.index += 1
+            qd_new = (nxt - q) / dt
+            if m.index >= len(m.samples):
+                self._motion = _Hold(nxt.copy())
+                qd_new = np.zeros(6)
+            return nxt.copy(), qd_new, (qd_new - qd) / dt
+        if isinstance(m, _Freedrive):
+            if m.guide is None:
+                return q, np.zeros(6), np.zeros(6)
+            guide_step = 0.5 * vmax * dt
+            q_new = q + np.clip(m.guide - q, -guide_step, guide_step)
+            return q_new, (q_new - q) / dt, np.zeros(6)
+        # hold
+        return m.q.copy(), np.zeros(6), np.zeros(6)
+
+    # ---- safety -------------------------------------------------------------------------------------------
+    def _protective_stop(self, reason: str) -> None:
+        """Enter a protective stop (lock held): brake, stop the program, report."""
+        if self.safety_mode == SafetyMode.PROTECTIVE_STOP:
+            return
+        self.safety_mode = SafetyMode.PROTECTIVE_STOP
+        self.protective_stop_time = time.monotonic()
+        self.protective_stop_reason = reason
+        self._stats.protective_stops += 1
+        self._motion = _Stop(PROTECTIVE_STOP_DECEL)
+        logger.warning("ur emulator: protective stop: %s", reason)
+        self._emit_text(f"C153: Protective stop: {reason}")
+        self._halt_program_async()
+
+    def trigger_protective_stop(self, reason: str) -> None:
+        """Raise a protective stop from outside (tests, a simulated collision)."""
+        with self._cond:
+            self._protective_stop(reason)
+
+    def unlock_protective_stop(self) -> str:
+        """Dashboard ``unlock protective stop``: the reply line."""
+        with self._cond:
+            if self.safety_mode != SafetyMode.PROTECTIVE_STOP:
+                return "Protective stop releasing"
+            if time.monotonic() - self.protective_stop_time < self.unlock_delay:
+                return (
+                    f"Cannot unlock protective stop until {self.unlock_delay:g}s after occurrence. "
+                    "Always inspect cause of protective stop before unlocking"
+                )
+            self.safety_mode = SafetyMode.NORMAL
+            self._motion = _Hold(self._q_cmd.copy())
+            self._emit_text("Protective stop released")
+            return "Protective stop releasing"
+
+    # ---- power (dashboard) --------------------------------------------------------------------------------
+    def power_on(self) -> None:
+        with self._cond:
+            if self.robot_mode in (RobotMode.POWER_OFF, RobotMode.POWER_ON, RobotMode.IDLE):
+                self.robot_mode = RobotMode.IDLE
+
+    def power_off(self) -> None:
+        with self._cond:
+            self.robot_mode = RobotMode.POWER_OFF
+            self._motion = _Hold(self._q_cmd.copy())
+            self._qd_cmd = np.zeros(6)
+        self.stop_program("power off")
+
+    def brake_release(self) -> None:
+        with self._cond:
+            if self.robot_mode in (RobotMode.IDLE, RobotMode.POWER_ON, RobotMode.RUNNING):
+                self.robot_mode = RobotMode.RUNNING
+
+    # ---- programs -----------------------------------------------------------------------------------------
+    def _emit_text(self, text: str) -> None:
+        self.messages.append(text)
+        msg = frames.build_text_message(text, timestamp=int((time.monotonic() - self._t0) * 1e6))
+        for fn in list(self.text_listeners):
+            fn(msg)
+
+    def submit_script(self, source: str) -> None:
+        """A program received on 30001/30002/30003: parse it and run it (a ``def`` replaces the running
+        one).
+        """
+        text = source if source.lstrip().startswith(("def ", "sec ")) else _wrap_snippet(source)
+        try:
+            program = parse_program(text)
+        except ScriptSyntaxError as exc:
+            logger.warning("ur emulator: program rejected: %s", exc)
+            self._emit_text(f"Syntax error: {exc}")
+            return
+        if program.kind == "sec":
+            self._start(program, secondary=True)
+            return
+        with self._cond:
+            refused = ""
+            if self.robot_mode != RobotMode.RUNNING:
+                refused = f"robot mode is {self.robot_mode.name}"
+            elif self.safety_mode != SafetyMode.NORMAL:
+                refused = f"safety mode is {self.safety_mode.name}"
+        if refused:
+            self._emit_text(f"Program {program.name} not started: {refused}")
+            return
+        self.stop_program(f"replaced by program {program.name}")
+        self._start(program, secondary=False)
+
+    def _start(self, program: Program, *, secondary: bool) -> None:
+        halt = threading.Event()
+        host: _Host = _SecondaryHost(self) if secondary else _Host(self)
+        host.bind(halt)
+        interp = Interpreter(program, host, halt, allowed_hosts=self.allowed_hosts)
+        thread = threading.Thread(
+            target=self._run_program,
+            args=(interp, halt, secondary),
+            name=f"urscript-{program.name}",
+            daemon=True,
+        )
+        with self._cond:
+            if secondary:
+                self._secondary = [s for s in self._secondary if s[1].is_alive()]
+                self._secondary.append((interp, thread, halt))
+            else:
+                self._program = (interp, thread, halt)
+                self.program_name = program.name
+                self.program_state = ProgramState.PLAYING
+                self._stats.programs_started += 1
+        thread.start()
+
+    def _run_program(self, interp: Interpreter, halt: threading.Event, secondary: bool) -> None:
+        name = interp.program.name
+        if self.realtime_priority is not None and not secondary:
+            # the program runs in the controller's real-time domain too (just below the clock)
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, self.realtime_priority - 1)))
+            except (OSError, AttributeError) as exc:
+                logger.warning("ur emulator: SCHED_FIFO for program %s refused (%s)", name, exc)
+        try:
+            interp.run()
+            outcome = "finished"
+        except ProgramHalted:
+            outcome = "halted"
+        except ScriptRuntimeError as exc:
+            outcome = "runtime error"
+            self._emit_text(f"Runtime exception in {name}: {exc}")
+        except Exception as exc:  # a bug in the interpreter must still stop the program cleanly
+            logger.exception("ur emulator: program %s crashed", name)
+            outcome = "runtime error"
+            self._emit_text(f"Runtime exception in {name}: {exc}")
+        finally:
+            interp.close_sockets()
+        if secondary:
+            return
+        with self._cond:
+            if self._program is not None and self._program[0] is interp:
+                self._program = None
+                self.program_state = ProgramState.STOPPED
+                if isinstance(self._motion, _Servo | _Speed | _Traj | _Freedrive):
+                    self._motion = _Stop(PROGRAM_END_DECEL)
+                self._cond.notify_all()
+        logger.info("ur emulator: program %s %s", name, outcome)
+
+    def _halt_program_async(self) -> None:
+        prog = self._program
+        if prog is not None:
+            prog[2].set()
+            prog[0].close_sockets()
+
+    def stop_program(self, reason: str) -> bool:
+        """Halt the running program and wait for it to end; True if one was running."""
+        with self._cond:
+            prog = self._program
+            secondaries = list(self._secondary) if reason == "emulator shutting down" else []
+        for p in [*secondaries, *([prog] if prog else [])]:
+            p[2].set()
+            p[0].close_sockets()
+            with self._cond:
+                self._cond.notify_all()
+            if p[1] is not threading.current_thread():
+                p[1].join(timeout=2.0)
+        if prog is not None:
+            logger.info("ur emulator: program %s stopped (%s)", prog[0].program.name, reason)
+        return prog is not None
+
+    # ---- state for servers/tests --------------------------------------------------------------------------
+    @property
+    def running_program(self) -> str | None:
+        """Name of the running program, or None."""
+        prog = self._program
+        return prog[0].program.name if prog is not None else None
+
+    def stats(self) -> ControllerStats:
+        """A copy of the counters."""
+        with self._cond:
+            return dataclasses.replace(self._stats)
+
+    def reset_stats(self) -> None:
+        """Zero the counters (e.g. after a warm-up)."""
+        with self._cond:
+            self._stats = ControllerStats()
+
+    def joint_positions(self) -> NDArray[np.float64]:
+        """The plant's measured joints (thread-safe)."""
+        with self.plant.lock:
+            return self.plant.joint_positions()
+
+    def last_sample(self) -> frames.RealtimeSample | None:
+        """What the last realtime frame reported."""
+        return self._sample
+
+    def guide(self, q: NDArray[np.float64]) -> None:
+        """Move the arm by hand in freedrive (an operator pushing it): it follows ``q`` at half speed.
+
+        Raises:
+            RuntimeError: freedrive is not active (a real arm would hold position).
+            ValueError: ``q`` is not 6 finite values within the joint limits.
+        """
+        arr = np.asarray(q, dtype=np.float64)
+        if arr.shape != (6,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"guide: expected 6 finite joint positions, got {arr.tolist()}")
+        if np.any(arr < self.plant.lower) or np.any(arr > self.plant.upper):
+            raise ValueError(f"guide: joints {arr.tolist()} are outside the limits")
+        with self._cond:
+            if not isinstance(self._motion, _Freedrive):
+                raise RuntimeError("guide: the arm is not in freedrive (the control program must enable it)")
+            self._motion.guide = arr
+
+    @property
+    def in_freedrive(self) -> bool:
+        """Freedrive is active."""
+        return isinstance(self._motion, _Freedrive)
+
+    # ---- what programs call (through _Host) ---------------------------------------------------------------
+    def _wait_cycles(self, n: int, halt: threading.Event, until: Callable[[], bool] | None = None) -> None:
+        with self._cond:
+            target = self._cycle + n
+            while not halt.is_set():
+                if (until is not None and until()) or (until is None and self._cycle >= target):
+                    return
+                self._cond.wait(timeout=0.05)
+        raise ProgramHalted
+
+    def _check_can_move(self, what: str) -> None:
+        if self.robot_mode != RobotMode.RUNNING:
+            raise ScriptRuntimeError(f"{what}: the robot is not running (mode {self.robot_mode.name})")
+        if self.safety_mode != SafetyMode.NORMAL:
+            raise ProgramHalted
+
+    def _check_limits(self, q: NDArray[np.float64], what: str) -> bool:
+        lo, hi = self.plant.lower, self.plant.upper
+        bad = np.nonzero((q < lo) | (q > hi))[0]
+        if bad.size:
+            j = int(bad[0])
+            self._protective_stop(
+                f"{what}: joint {j} target {q[j]:.4f} rad outside [{lo[j]:.4f}, {hi[j]:.4f}]"
+            )
+            return False
+        return True
+
+    def servoj(self, q: list[float], t: float, lookahead: float, gain: float, halt: threading.Event) -> None:
+        target = np.asarray(q, dtype=np.float64)
+        with self._cond:
+            self._check_can_move("servoj")
+            self._stats.servoj_calls += 1
+            m = self._motion
+            prev = m.target if isinstance(m, _Servo) else self._q_cmd.copy()
+            if not self._check_limits(target, "servoj"):
+                raise ProgramHalted
+            implied = np.abs(target - prev) / t
+            vmax = self.plant.velocity_limits
+            if np.any(implied > vmax * SPEED_TOLERANCE):
+                j = int(np.argmax(implied / vmax))
+                self._protective_stop(
+                    f"servoj setpoint implies joint {j} speed {implied[j]:.3f} rad/s "
+                    f"over its limit {vmax[j]:.3f}"
+                )
+                raise ProgramHalted
+            if isinstance(m, _Servo):
+                # continue from where the reference is now, so a late setpoint does not jump
+                frac = min(1.0, m.elapsed / m.t)
+                start = m.prev + (m.target - m.prev) * frac
+                # the previous call covered m.cycles cycles; every cycle after that without a call was missed
+                gap = self._cycle - (m.registered_cycle + m.cycles)
+                if gap > 0:
+                    self._stats.missed_servo_cycles += gap
+            else:
+                start = prev
+            n = max(1, round(t / self.period))
+            self._motion = _Servo(start, target, t, lookahead, gain, registered_cycle=self._cycle, cycles=n)
+        self._wait_cycles(n, halt)
+
+    def speedj(self, qd: list[float], a: float, t: float | None, halt: threading.Event) -> None:
+        vel = np.asarray(qd, dtype=np.float64)
+        n = max(1, round((t if t is not None else self.period) / self.period))
+        with self._cond:
+            self._check_can_move("speedj")
+            vmax = self.plant.velocity_limits
+            if np.any(np.abs(vel) > vmax * SPEED_TOLERANCE):
+                j = int(np.argmax(np.abs(vel) / vmax))
+                self._protective_stop(
+                    f"speedj: joint {j} speed {vel[j]:.3f} rad/s over its limit {vmax[j]:.3f}"
+                )
+                raise ProgramHalted
+            self._motion = _Speed(vel, a, self._cycle + n + 1)
+        self._wait_cycles(n, halt)
+
+    def stopj(self, a: float, halt: threading.Event) -> None:
+        with self._cond:
+            if not isinstance(self._motion, _Hold):
+                self._motion = _Stop(a)
+        self._wait_cycles(0, halt, until=lambda: isinstance(self._motion, _Hold))
+
+    def movej(self, q: list[float], a: float, v: float, t: float, halt: threading.Event) -> None:
+        target = np.asarray(q, dtype=np.float64)
+        with self._cond:
+            self._check_can_move("movej")
+            if not self._check_limits(target, "movej"):
+                raise ProgramHalted
+            start = self._q_cmd.copy()
+            delta = target - start
+            dist = float(np.max(np.abs(delta)))
+            if dist < 1e-9:
+                return
+            vmax = self.plant.velocity_limits
+            ratio = np.abs(delta) / dist
+            v_cap = float(np.min(np.where(ratio > 1e-9, vmax / np.maximum(ratio, 1e-9), np.inf)))
+            s = _trapezoid(dist, min(v, v_cap), a, self.period, t)
+            self._motion = _Traj(start[None, :] + s[:, None] * delta[None, :])
+        self._wait_cycles(0, halt, until=lambda: not isinstance(self._motion, _Traj))
+
+    def movel(self, pose: list[float], a: float, v: float, t: float, halt: threading.Event) -> None:
+        with self._cond:
+            self._check_can_move("movel")
+            start_q = self._q_cmd.copy()
+        t0 = self.plant.fk(start_q)
+        t1 = pose6_to_matrix(np.asarray(pose, dtype=np.float64))
+        dp = t1[:3, 3] - t0[:3, 3]
+        r0 = t0[:3, :3]
+        w = quat_to_rotvec(matrix_to_quat(r0.T @ t1[:3, :3]))
+        dist = float(np.linalg.norm(dp))
+        s = _trapezoid(dist if dist > 1e-6 else float(np.linalg.norm(w)), v, a, self.period, t)
+        samples = np.empty((len(s), 6))
+        q_prev = start_q
+        for i, si in enumerate(s):
+            ti = np.eye(4)
+            ti[:3, :3] = r0 @ quat_to_matrix(rotvec_to_quat(w * si))
+            ti[:3, 3] = t0[:3, 3] + dp * si
+            qi = self.plant.ik(ti, q_prev)
+            if qi is None:
+                raise ScriptRuntimeError(
+                    f"movel: no inverse kinematics solution at {100 * si:.0f}% of the path"
+                )
+            samples[i] = qi
+            q_prev = qi
+        steps = np.abs(np.diff(np.vstack([start_q, samples]), axis=0)) / self.period
+        if np.any(steps > self.plant.velocity_limits):
+            raise ScriptRuntimeError(
+                "movel: the path needs joint speeds over the limits (near a singularity?)"
+            )
+        with self._cond:
+            self._check_can_move("movel")
+            self._motion = _Traj(samples)
+        self._wait_cycles(0, halt, until=lambda: not isinstance(self._motion, _Traj))
+
+    def freedrive(self, on: bool, halt: threading.Event) -> None:
+        with self._cond:
+            if on:
+                self._check_can_move("freedrive_mode")
+                if not isinstance(self._motion, _Freedrive):
+                    self._motion = _Freedrive()
+                    self._emit_text("Freedrive mode on")
+            elif isinstance(self._motion, _Freedrive):
+                self._motion = _Hold(self._q_cmd.copy())
+                self._emit_text("Freedrive mode off")
+
+    def actual_q(self) -> list[float]:
+        with self.plant.lock:
+            return [float(v) for v in self.plant.joint_positions()]
+
+    def target_q(self) -> list[float]:
+        with self._cond:
+            return [float(v) for v in self._q_cmd]
+
+    def actual_tcp_pose(self) -> list[float]:
+        with self.plant.lock:
+            pose = self.plant.tcp_pose()
+        return [float(v) for v in np.concatenate([pose[:3], quat_to_rotvec(pose[3:])])]
+
+
+def _wrap_snippet(source: str) -> str:
+    """Bare script lines (no ``def``) run as a one-off program, as the controller does."""
+    body = "\n".join("  " + line.strip() for line in source.splitlines() if line.strip())
+    return f"def snippet():\n{body}\nend\n"
+
+
+class _Host:
+    """The :class:`~.urscript.MotionHost` that a program's interpreter sees."""
+
+    def __init__(self, ctl: Controller) -> None:
+        self.ctl = ctl
+        self.period = ctl.period
+        self._halt_event = threading.Event()
+
+    def _h(self) -> threading.Event:
+        return self._halt_event
+
+    def bind(self, halt: threading.Event) -> None:
+        self._halt_event = halt
+
+    def servoj(self, q: list[float], t: float, lookahead_time: float, gain: float) -> None:
+        self.ctl.servoj(q, t, lookahead_time, gain, self._h())
+
+    def speedj(self, qd: list[float], a: float, t: float | None) -> None:
+        self.ctl.speedj(qd, a, t, self._h())
+
+    def stopj(self, a: float) -> None:
+        self.ctl.stopj(a, self._h())
+
+    def movej(self, q: list[float], a: float, v: float, t: float) -> None:
+        self.ctl.movej(q, a, v, t, self._h())
+
+    def movel(self, pose: list[float], a: float, v: float, t: float) -> None:
+        self.ctl.movel(pose, a, v, t, self._h())
+
+    def wait_cycles(self, n: int) -> None:
+        self.ctl._wait_cycles(n, self._h())
+
+    def freedrive(self, on: bool) -> None:
+        self.ctl.freedrive(on, self._h())
+
+    def actual_q(self) -> list[float]:
+        return self.ctl.actual_q()
+
+    def target_q(self) -> list[float]:
+        return self.ctl.target_q()
+
+    def actual_tcp_pose(self) -> list[float]:
+        return self.ctl.actual_tcp_pose()
+
+    def textmsg(self, text: str) -> None:
+        self.ctl._emit_text(text)
+
+
+class _SecondaryHost(_Host):
+    """Secondary (``sec``) programs may not move the arm."""
+
+    def _no_motion(self, what: str) -> None:
+        raise ScriptRuntimeError(f"{what} is not allowed in a secondary program")
+
+    def servoj(self, q: list[float], t: float, lookahead_time: float, gain: float) -> None:
+        self._no_motion("servoj")
+
+    def speedj(self, qd: list[float], a: float, t: float | None) -> None:
+        self._no_motion("speedj")
+
+    def stopj(self, a: float) -> None:
+        self._no_motion("stopj")
+
+    def movej(self, q: list[float], a: float, v: float, t: float) -> None:
+        self._no_motion("movej")
+
+    def movel(self, pose: list[float], a: float, v: float, t: float) -> None:
+        self._no_motion("movel")
+
+    def freedrive(self, on: bool) -> None:
+        self._no_motion("freedrive_mode")

@@ -1,0 +1,393 @@
+"""TCP servers of the emulated controller: realtime, primary, secondary, dashboard, Robotiq gripper.
+
+Each server binds one port (0 picks a free one), accepts clients in a thread and reads each client in its own
+thread. What the controller sends (frames, state, text) goes through :meth:`_Client.push`, which never blocks
+the control clock: bytes a slow client cannot take are queued, and a client that falls more than
+:data:`MAX_BACKLOG` bytes behind is dropped, as a real controller drops a client that does not read.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+import socket
+import threading
+import time
+from collections.abc import Callable
+
+from metadp_deploy.robots.ur.constants import ProgramState, RobotMode, SafetyMode
+from metadp_deploy.sim.ur_emulator.controller import Controller
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["DashboardServer", "RobotiqServer", "ScriptAssembler", "StateServer", "TcpServer"]
+
+#: Bytes a client may lag behind before it is dropped.
+MAX_BACKLOG = 1 << 20
+
+
+class _Client:
+    def __init__(self, sock: socket.socket, addr: tuple[str, int]) -> None:
+        self.sock = sock
+        self.addr = addr
+        self.lock = threading.Lock()
+        self.pending = bytearray()
+        self.closed = False
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def push(self, data: bytes) -> None:
+        """Queue ``data`` and send what the socket takes now (non-blocking)."""
+        if self.closed or not data:
+            return
+        with self.lock:
+            self.pending += data
+            try:
+                sent = self.sock.send(self.pending, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                sent = 0
+            except OSError:
+                self.close()
+                return
+            del self.pending[:sent]
+            if len(self.pending) > MAX_BACKLOG:
+                logger.warning("ur emulator: dropping %s:%d (not reading)", *self.addr)
+                self.close()
+
+    def send_line(self, text: str) -> None:
+        self.push((text + "\n").encode("utf-8"))
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        with contextlib.suppress(OSError):
+            self.sock.shutdown(socket.SHUT_RDWR)
+        self.sock.close()
+
+
+class TcpServer:
+    """Accepts clients on ``host:port``; calls ``on_connect(client)`` then ``on_data(client, bytes)`` per
+    read.
+    """
+
+    def __init__(self, name: str, host: str, port: int) -> None:
+        self.name = name
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self._sock.bind((host, port))
+        except OSError as exc:
+            self._sock.close()
+            raise OSError(f"ur emulator: cannot bind the {name} server to {host}:{port}: {exc}") from exc
+        self._sock.listen(8)
+        self.host = host
+        self.port: int = self._sock.getsockname()[1]
+        self.clients: list[_Client] = []
+        self._lock = threading.Lock()
+        self._closed = False
+        self._thread = threading.Thread(target=self._accept, name=f"ur-emulator-{name}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def on_connect(self, client: _Client) -> None:
+        """Called when a client connects (before reading)."""
+
+    def on_data(self, client: _Client, data: bytes) -> None:
+        """Called with each chunk a client sends."""
+
+    def on_disconnect(self, client: _Client) -> None:
+        """Called when a client goes away."""
+
+    def _accept(self) -> None:
+        while not self._closed:
+            try:
+                sock, addr = self._sock.accept()
+            except OSError:
+                return
+            client = _Client(sock, addr)
+            with self._lock:
+                self.clients.append(client)
+            try:
+                self.on_connect(client)
+            except OSError:
+                client.close()
+                continue
+            threading.Thread(
+                target=self._read, args=(client,), name=f"ur-emulator-{self.name}-client", daemon=True
+            ).start()
+
+    def _read(self, client: _Client) -> None:
+        try:
+            while not client.closed:
+                try:
+                    data = client.sock.recv(65536)
+                except OSError:
+                    break
+                if not data:
+                    break
+                self.on_data(client, data)
+        finally:
+            client.close()
+            with self._lock:
+                if client in self.clients:
+                    self.clients.remove(client)
+            self.on_disconnect(client)
+
+    def broadcast(self, data: bytes) -> None:
+        """Push ``data`` to every client."""
+        with self._lock:
+            clients = list(self.clients)
+        for c in clients:
+            c.push(data)
+
+    def drop_clients(self) -> None:
+        """Close every client connection (the server keeps listening)."""
+        with self._lock:
+            clients = list(self.clients)
+        for c in clients:
+            c.close()
+
+    def close(self) -> None:
+        self._closed = True
+        with contextlib.suppress(OSError):
+            self._sock.shutdown(socket.SHUT_RDWR)
+        self._sock.close()
+        self.drop_clients()
+
+
+class ScriptAssembler:
+    """Collects URScript text from a stream into whole programs.
+
+    A program starts with ``def name():``/``sec name():`` in column 0 and ends with ``end`` in column 0.
+    Complete
+    lines outside a program are single-line programs (the controller runs them as they come).
+    """
+
+    def __init__(self) -> None:
+        self._partial = ""
+        self._program: list[str] | None = None
+
+    def feed(self, text: str) -> list[str]:
+        self._partial += text
+        *lines, self._partial = self._partial.split("\n")
+        out: list[str] = []
+        for line in lines:
+            line = line.rstrip("\r")
+            if self._program is None:
+                if line.startswith(("def ", "sec ")):
+                    self._program = [line]
+                elif line.strip() and not line.lstrip().startswith("#"):
+                    out.append(line.strip() + "\n")
+            else:
+                self._program.append(line)
+                if line.rstrip() == "end" and not line[:1].isspace():
+                    out.append("\n".join(self._program) + "\n")
+                    self._program = None
+        return out
+
+
+class StateServer(TcpServer):
+    """Primary (30001), secondary (30002) or realtime (30003): sends state, accepts URScript programs.
+
+    Args:
+        kind: ``"primary"``, ``"secondary"`` or ``"realtime"``.
+        version_message: sent first on connect (primary and secondary only).
+    """
+
+    def __init__(self, kind: str, host: str, port: int, ctl: Controller, version_message: bytes) -> None:
+        super().__init__(kind, host, port)
+        self.kind = kind
+        self.ctl = ctl
+        self._version_message = version_message
+        self._assemblers: dict[int, ScriptAssembler] = {}
+        self.programs_received = 0
+
+    def on_connect(self, client: _Client) -> None:
+        self._assemblers[id(client)] = ScriptAssembler()
+        if self.kind != "realtime":
+            client.push(self._version_message)
+
+    def on_data(self, client: _Client, data: bytes) -> None:
+        assembler = self._assemblers.setdefault(id(client), ScriptAssembler())
+        for program in assembler.feed(data.decode("utf-8", "replace")):
+            self.programs_received += 1
+            self.ctl.submit_script(program)
+
+    def on_disconnect(self, client: _Client) -> None:
+        self._assemblers.pop(id(client), None)
+
+
+DASHBOARD_GREETING = "Connected: Universal Robots Dashboard Server"
+
+
+class DashboardServer(TcpServer):
+    """Dashboard (29999): one request line, one reply line (the UR g5 reply texts).
+
+    Two emulator-only commands (no UR controller has them): ``emulator stats`` (the control clock's counters
+    as one JSON line) and ``emulator reset stats``.
+    """
+
+    def __init__(self, host: str, port: int, ctl: Controller, polyscope: str) -> None:
+        super().__init__("dashboard", host, port)
+        self.ctl = ctl
+        self.polyscope = polyscope
+        self._buffers: dict[int, str] = {}
+        self.loaded = ""
+
+    def on_connect(self, client: _Client) -> None:
+        client.send_line(DASHBOARD_GREETING)
+
+    def on_data(self, client: _Client, data: bytes) -> None:
+        buf = self._buffers.get(id(client), "") + data.decode("utf-8", "replace")
+        *lines, rest = buf.split("\n")
+        self._buffers[id(client)] = rest
+        for line in lines:
+            reply = self.handle(line.strip())
+            client.send_line(reply)
+            if line.strip() == "quit":
+                client.close()
+
+    def handle(self, cmd: str) -> str:
+        """The reply to one command line."""
+        ctl = self.ctl
+        low = cmd.lower()
+        if low == "power on":
+            ctl.power_on()
+            return "Powering on"
+        if low == "power off":
+            ctl.power_off()
+            return "Powering off"
+        if low == "brake release":
+            ctl.brake_release()
+            return "Brake releasing"
+        if low == "unlock protective stop":
+            return ctl.unlock_protective_stop()
+        if low == "close safety popup":
+            return "closing safety popup"
+        if low == "close popup":
+            return "closing popup"
+        if low == "robotmode":
+            return f"Robotmode: {RobotMode(ctl.robot_mode).name}"
+        if low == "safetymode":
+            return f"Safetymode: {SafetyMode(ctl.safety_mode).name}"
+        if low == "safetystatus":
+            return f"Safetystatus: {SafetyMode(ctl.safety_mode).name}"
+        if low == "programstate":
+            state = "PLAYING" if ctl.program_state == ProgramState.PLAYING else "STOPPED"
+            return f"{state} {ctl.program_name or '<unnamed>'}"
+        if low == "running":
+            return f"Program running: {'true' if ctl.program_state == ProgramState.PLAYING else 'false'}"
+        if low == "stop":
+            return "Stopped" if ctl.stop_program("dashboard stop") else "Failed to execute: stop"
+        if low == "play":
+            return "Failed to execute: play"  # the emulator has no .urp programs; send URScript instead
+        if low == "pause":
+            return "Failed to execute: pause"
+        if low.startswith("load "):
+            return f"File not found: {cmd[5:].strip()}"
+        if low == "polyscopeversion":
+            return f"URSoftware {self.polyscope} (emulator)"
+        if low == "is in remote control":
+            return "true"
+        if low == "get robot model":
+            return "UR3"
+        if low == "get serial number":
+            return "EMULATOR0001"
+        if low == "restart safety":
+            return "Restarting safety"
+        if low == "emulator stats":
+            # emulator-only extension (not a UR command): the control clock's counters as JSON
+            return json.dumps(dataclasses.asdict(ctl.stats()))
+        if low == "emulator reset stats":
+            ctl.reset_stats()
+            return "Stats reset"
+        if low == "quit":
+            return "Disconnected"
+        return f"could not understand: '{cmd}'"
+
+
+class RobotiqServer(TcpServer):
+    """The Robotiq URCap gripper socket (63352): ``SET VAR VAL [VAR VAL …]`` → ``ack``, ``GET VAR`` → ``VAR
+    VAL``.
+
+    Variables: ACT (activate), GTO (go to), POS (requested position 0 open … 255 closed; GET returns the
+    measured
+    one), PRE (the position request echo), SPE, FOR (0 … 255), STA (0 reset, 1 activating, 3 active), OBJ (0
+    moving,
+    1/2 stopped on an object, 3 at the requested position), FLT (fault, 0).
+    """
+
+    ACTIVATION_TIME = 0.3
+
+    def __init__(self, host: str, port: int, ctl: Controller) -> None:
+        super().__init__("robotiq", host, port)
+        self.ctl = ctl
+        self._buffers: dict[int, str] = {}
+        self._vars = {"ACT": 0, "GTO": 0, "PRE": 0, "SPE": 255, "FOR": 150, "FLT": 0}
+        self._activated_at: float | None = None
+        self._lock = threading.Lock()
+
+    def on_data(self, client: _Client, data: bytes) -> None:
+        buf = self._buffers.get(id(client), "") + data.decode("ascii", "replace")
+        *lines, rest = buf.split("\n")
+        self._buffers[id(client)] = rest
+        for line in lines:
+            if line.strip():
+                client.send_line(self.handle(line.strip()))
+
+    def _status(self) -> int:
+        if self._vars["ACT"] != 1 or self._activated_at is None:
+            return 0
+        return 3 if time.monotonic() - self._activated_at >= self.ACTIVATION_TIME else 1
+
+    def handle(self, line: str) -> str:
+        parts = line.split()
+        with self._lock:
+            if parts[0] == "GET" and len(parts) == 2:
+                var = parts[1]
+                if var == "STA":
+                    return f"STA {self._status()}"
+                if var == "POS":
+                    with self.ctl.plant.lock:
+                        return f"POS {self.ctl.plant.gripper_position()}"
+                if var == "OBJ":
+                    if self._status() != 3 or self._vars["GTO"] != 1:
+                        return "OBJ 0"
+                    with self.ctl.plant.lock:
+                        return f"OBJ {self.ctl.plant.gripper_object_status()}"
+                if var in self._vars:
+                    return f"{var} {self._vars[var]}"
+                return "?"
+            if parts[0] == "SET" and len(parts) >= 3 and len(parts) % 2 == 1:
+                pairs = list(zip(parts[1::2], parts[2::2], strict=True))
+                new: dict[str, int] = {}
+                for var, val in pairs:
+                    name = "PRE" if var == "POS" else var
+                    if name not in self._vars or not val.lstrip("-").isdigit():
+                        return "?"
+                    ival = int(val)
+                    if not 0 <= ival <= 255:
+                        return "?"
+                    new[name] = ival
+                if new.get("ACT") == 1 and self._vars["ACT"] != 1:
+                    self._activated_at = time.monotonic()
+                if new.get("ACT") == 0:
+                    self._activated_at = None
+                self._vars.update(new)
+                if (
+                    self._status() == 3
+                    and self._vars["GTO"] == 1
+                    and ({"PRE", "SPE", "FOR", "GTO"} & set(new))
+                ):
+                    with self.ctl.plant.lock:
+                        self.ctl.plant.gripper_command(
+                            self._vars["PRE"], self._vars["SPE"], self._vars["FOR"]
+                        )
+                return "ack"
+            return "?"
+
+
+ServerFactory = Callable[[], TcpServer]

@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Recipe of the default checkpoint shipped in metadp_deploy/assets/default_checkpoint.
+# Runs the project's own commands: twin demonstrations → training → packaging → evaluation.
+#   usage: scripts/default_checkpoint/recipe.sh WORK_DIR [STEPS]
+# On the 2-core CPU VM it was built on, STEPS=250 took about 30 minutes (see the runtime README).
+set -euo pipefail
+WORK=${1:?usage: recipe.sh WORK_DIR [STEPS]}
+STEPS=${2:-250}
+HERE=$(cd "$(dirname "$0")" && pwd)
+REPO=$(cd "$HERE/../.." && pwd)
+MDP=${MDP:-metadp-deploy}
+
+# 1. 100 successful expert demonstrations of peg-insertion on the twin UR3 (paper rig, seeds 0..).
+$MDP sim-demos --task peg-insertion --episodes 100 --seed 0 --out "$WORK/demos" --no-progress
+# 2. Train with the policy's CPU configuration.
+$MDP train --data "$WORK/demos" --out "$WORK/run" --config "$HERE/train.toml" --steps "$STEPS" \
+    --device cpu --auto-workspace --no-progress
+# 3. Package the latest checkpoint (weights, config, instruction cache; no optimizer state).
+python "$HERE/package.py" "$WORK/run" "$REPO/python/metadp_deploy/assets/default_checkpoint"
+# 4. Measure: 25 seeded episodes (seeds 1000..1024, unseen in the demos) through the nodes, plus the expert.
+$MDP -q eval --robot sim-ur3 --episodes 25 --runs 1 --json | tail -n 1 > "$WORK/eval_policy.json"
+$MDP -q eval --robot sim-ur3 --episodes 25 --runs 1 --policy expert --json | tail -n 1 > "$WORK/eval_expert.json"

@@ -1,0 +1,128 @@
+"""Meta-manipulation label file: vocabulary, schedules, test-time rules, labelling and validation."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from metadp_deploy.data import LabelError, label_episode, load_meta_labels
+from metadp_deploy.data.labels import check_episode_labels
+
+PAPER_TASKS = (
+    "insert_onto_square_peg",
+    "light_bulb_in",
+    "place_shape_in_shape_sorter",
+    "stack_cups",
+    "close_jar",
+    "open_drawer",
+    "put_groceries_in_cupboard",
+    "stack_blocks",
+)
+
+
+def test_shipped_file_has_every_task() -> None:
+    meta = load_meta_labels()
+    for task in (*PAPER_TASKS, "peg-insertion", "open-drawer", "stack-blocks", "square-peg"):
+        assert task in meta.tasks, task
+    assert meta.schedule("peg-insertion").stages == ("pre-grasp", "grasp", "raise", "pre-release", "release")
+    assert meta.schedule("peg-insertion").robot == "ur3"
+    assert {"pre-grasp", "grasp", "raise", "pre-release", "release", "pull", "push", "rotate"} <= set(
+        meta.labels
+    )
+    assert all(s.source == "rlbench" for t, s in meta.tasks.items() if t in PAPER_TASKS)
+
+
+def test_test_time_rules() -> None:
+    meta = load_meta_labels()
+    drawer = meta.schedule("open_drawer")
+    assert [drawer.label_at(s) for s in range(7)] == [
+        "pre-grasp",
+        "grasp",
+        "pull",
+        "pre-grasp",
+        "grasp",
+        "pull",
+        "pre-grasp",
+    ]
+    peg = meta.schedule("peg-insertion")
+    assert [peg.label_at(s) for s in (0, 4, 5, 24)] == ["pre-grasp", "release", "release", "release"]
+    with pytest.raises(LabelError, match="step"):
+        peg.label_at(-1)
+
+
+def test_fits_and_labels_for() -> None:
+    meta = load_meta_labels()
+    cups = meta.schedule("stack_cups")  # cycle of 5, no partial passes
+    assert cups.fits(10) and not cups.fits(7) and not cups.fits(0)
+    assert cups.labels_for(10)[5:] == cups.stages
+    drawer = meta.schedule("open_drawer")  # cycle with partial passes
+    assert drawer.labels_for(4) == ("pre-grasp", "grasp", "pull", "pre-grasp")
+    with pytest.raises(
+        LabelError, match=r"episode 'e7'.*'stack_cups' expects a multiple of 5 stages.*got 7 stages"
+    ):
+        cups.labels_for(7, episode="e7")
+
+
+def test_label_episode(episode_factory) -> None:
+    ep = episode_factory("x", labelled=False)
+    assert ep.labels == ()
+    out = label_episode(ep)
+    assert out.labels == ("pre-grasp", "grasp", "raise", "pre-release", "release")
+    short = episode_factory("short", keyframes=(0, 10, 29), labelled=False)
+    with pytest.raises(
+        LabelError, match=r"episode 'short': field 'keyframes': task 'peg-insertion' expects exactly 5 stages"
+    ):
+        label_episode(short)
+    with pytest.raises(LabelError, match="task 'nope': no label schedule"):
+        label_episode(ep, task="nope")
+    bad = dataclasses.replace(out, labels=("pre-grasp", "grasp", "lift", "pre-release", "release"))
+    with pytest.raises(LabelError, match=r"field 'labels\[2\]': unknown label 'lift'"):
+        check_episode_labels(bad)
+    with pytest.raises(LabelError, match="label 'lift': unknown"):
+        load_meta_labels().check_label("lift")
+
+
+GOOD = """
+version = 1
+[vocabulary]
+grasp = "close on it"
+pull = "pull it"
+[tasks.t]
+stages = ["grasp", "pull"]
+mode = "cycle"
+"""
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        (GOOD.replace('"pull"]', '"yank"]'), r"tasks.t.stages\[1\]: unknown label 'yank'"),
+        (GOOD.replace("version = 1", "version = 2"), "field 'version': expected 1, got 2"),
+        (
+            GOOD.replace('mode = "cycle"', 'mode = "sometimes"'),
+            r"tasks.t.mode: expected one of \['once', 'cycle'\]",
+        ),
+        (GOOD + "colour = 'red'\n", r"tasks.t: unknown key\(s\) \['colour'\]"),
+        (GOOD.replace('mode = "cycle"', 'mode = "once"\nallow_partial = true'), "allow_partial: only valid"),
+        (GOOD.replace("[vocabulary]", "[vocabulary]\n'Pre Grasp' = 'x'"), "expected a lower-case name"),
+        (GOOD + "[[oops\n", "not valid TOML"),
+        (GOOD.replace('stages = ["grasp", "pull"]', "stages = []"), "expected at least one label"),
+    ],
+)
+def test_invalid_label_files(tmp_path: Path, text: str, match: str) -> None:
+    f = tmp_path / "labels.toml"
+    f.write_text(text)
+    with pytest.raises(LabelError, match=match) as info:
+        load_meta_labels(f)
+    assert str(f) in str(info.value)
+
+
+def test_custom_file_loads(tmp_path: Path) -> None:
+    f = tmp_path / "labels.toml"
+    f.write_text(GOOD)
+    meta = load_meta_labels(f)
+    assert meta.labels == ("grasp", "pull") and meta.schedule("t").label_at(3) == "pull"
+    with pytest.raises(FileNotFoundError):
+        load_meta_labels(tmp_path / "missing.toml")

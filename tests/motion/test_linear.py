@@ -1,0 +1,162 @@
+"""Property tests of the straight-line planner on random seeded start/goal pairs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from metadp_deploy.motion import CartesianLimits, PlanningError, plan_linear
+from metadp_deploy.motion.rotations import quat_angle, quat_from_rotvec, quat_slerp
+
+LIMITS = CartesianLimits(
+    linear_velocity=0.3,
+    linear_acceleration=1.5,
+    linear_jerk=12.0,
+    angular_velocity=1.2,
+    angular_acceleration=5.0,
+    angular_jerk=50.0,
+)
+
+
+def _random_pose(rng: np.random.Generator) -> np.ndarray:
+    pos = rng.uniform(-0.5, 0.5, 3)
+    q = rng.normal(size=4)
+    return np.concatenate([pos, q / np.linalg.norm(q)])
+
+
+@given(seed=st.integers(0, 2**32 - 1), scale=st.sampled_from([1e-4, 0.01, 0.3, 1.0]))
+def test_random_motion_is_straight_slerped_limited_and_ends_at_goal(seed: int, scale: float) -> None:
+    rng = np.random.default_rng(seed)
+    start = _random_pose(rng)
+    goal = _random_pose(rng)
+    goal[:3] = start[:3] + scale * (goal[:3] - start[:3])
+    traj = plan_linear(start, goal, LIMITS)
+    assert traj.duration > 0
+    d = goal[:3] - start[:3]
+    u = d / np.linalg.norm(d)
+    q0, q1 = start[3:], goal[3:]
+    times = np.linspace(0.0, traj.duration, 400)
+    h = 1e-4
+    prev_s = -1.0
+    for t in times:
+        smp = traj.sample(float(t))
+        rel = smp.position - start[:3]
+        off = rel - np.dot(rel, u) * u
+        assert np.linalg.norm(off) < 1e-4, "path leaves the straight segment by >= 0.1 mm"
+        along = float(np.dot(rel, u))
+        assert -1e-9 <= along <= np.linalg.norm(d) + 1e-9
+        ref = quat_slerp(q0, q1, smp.s)
+        assert math.degrees(quat_angle(ref, smp.quaternion)) < 0.01
+        assert smp.s >= prev_s - 1e-12
+        prev_s = smp.s
+        assert np.linalg.norm(smp.linear_velocity) <= LIMITS.linear_velocity * (1 + 1e-6)
+        assert np.linalg.norm(smp.angular_velocity) <= LIMITS.angular_velocity * (1 + 1e-6)
+        assert np.linalg.norm(smp.linear_acceleration) <= LIMITS.linear_acceleration * (1 + 1e-6)
+        assert np.linalg.norm(smp.angular_acceleration) <= LIMITS.angular_acceleration * (1 + 1e-6)
+        if t + h <= traj.duration:
+            nxt = traj.sample(float(t + h))
+            jerk_lin = np.linalg.norm(nxt.linear_acceleration - smp.linear_acceleration) / h
+            jerk_ang = np.linalg.norm(nxt.angular_acceleration - smp.angular_acceleration) / h
+            assert jerk_lin <= LIMITS.linear_jerk * (1 + 1e-4)
+            assert jerk_ang <= LIMITS.angular_jerk * (1 + 1e-4)
+    end = traj.sample(traj.duration)
+    np.testing.assert_allclose(end.position, goal[:3], atol=1e-9)
+    assert math.degrees(quat_angle(end.quaternion, goal[3:])) < 1e-6
+    assert np.linalg.norm(end.linear_velocity) < 1e-9
+    assert np.linalg.norm(end.angular_velocity) < 1e-9
+
+
+def test_velocity_matches_finite_difference_of_position(rng: np.random.Generator) -> None:
+    start, goal = _random_pose(rng), _random_pose(rng)
+    traj = plan_linear(start, goal, LIMITS)
+    h = 1e-5
+    for t in np.linspace(0.01, traj.duration - 0.01, 20):
+        a, b = traj.sample(float(t - h)), traj.sample(float(t + h))
+        np.testing.assert_allclose(
+            (b.position - a.position) / (2 * h), traj.sample(float(t)).linear_velocity, atol=1e-5
+        )
+
+
+def test_limit_that_binds_is_reached() -> None:
+    # A long pure translation reaches the velocity limit; a pure rotation the angular one.
+    start = np.array([0, 0, 0, 0, 0, 0, 1.0])
+    goal = np.array([1.0, 0, 0, 0, 0, 0, 1.0])
+    traj = plan_linear(start, goal, LIMITS)
+    vmax = max(
+        np.linalg.norm(traj.sample(float(t)).linear_velocity) for t in np.linspace(0, traj.duration, 500)
+    )
+    assert vmax == pytest.approx(LIMITS.linear_velocity, rel=1e-3)
+    rot = np.concatenate([[0.0, 0, 0], quat_from_rotvec([0, 0, 3.0])])
+    traj = plan_linear(start, rot, LIMITS)
+    wmax = max(
+        np.linalg.norm(traj.sample(float(t)).angular_velocity) for t in np.linspace(0, traj.duration, 500)
+    )
+    assert wmax == pytest.approx(LIMITS.angular_velocity, rel=1e-3)
+    assert np.linalg.norm(traj.sample(traj.duration / 2).position) == 0.0
+
+
+def test_identical_start_and_goal_gives_zero_duration() -> None:
+    pose = np.array([0.1, 0.2, 0.3, 0, 0, 0, 1.0])
+    traj = plan_linear(pose, pose, LIMITS)
+    assert traj.duration == 0.0
+    np.testing.assert_allclose(traj.sample(1.0).pose, pose)
+
+
+def test_goal_quaternion_sign_does_not_change_the_motion() -> None:
+    start = np.array([0, 0, 0, 0, 0, 0, 1.0])
+    q = quat_from_rotvec([0.3, 0, 0])
+    a = plan_linear(start, np.concatenate([[0.1, 0, 0], q]), LIMITS)
+    b = plan_linear(start, np.concatenate([[0.1, 0, 0], -q]), LIMITS)
+    assert a.duration == pytest.approx(b.duration)
+    assert a.angle == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize(
+    ("pose", "match"),
+    [
+        (np.array([0, 0, 0, 0, 0, 0, 1.0, 0]), "shape"),
+        (np.array([np.nan, 0, 0, 0, 0, 0, 1.0]), "NaN"),
+        (np.array([0, 0, 0, 0, 0, 0, 2.0]), "norm"),
+    ],
+)
+def test_malformed_goal_is_refused(pose: np.ndarray, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        plan_linear(np.array([0, 0, 0, 0, 0, 0, 1.0]), pose, LIMITS)
+
+
+def test_limits_are_validated() -> None:
+    with pytest.raises(ValueError, match="linear_velocity"):
+        CartesianLimits(linear_velocity=0.0)
+    with pytest.raises(ValueError, match="angular_jerk"):
+        CartesianLimits(angular_jerk=float("nan"))
+
+
+def test_planning_error_is_a_runtime_error() -> None:
+    assert issubclass(PlanningError, RuntimeError)
+
+
+def test_brake_stops_on_the_segment_within_limits(rng: np.random.Generator) -> None:
+    start, goal = _random_pose(rng), _random_pose(rng)
+    traj = plan_linear(start, goal, LIMITS)
+    t_brake = 0.4 * traj.duration
+    s_at = traj.sample(t_brake).s
+    stop = traj.brake(t_brake)
+    assert 0 < stop.duration < traj.duration
+    first = stop.sample(0.0)
+    np.testing.assert_allclose(first.position, traj.sample(t_brake).position, atol=1e-9)
+    np.testing.assert_allclose(first.linear_velocity, traj.sample(t_brake).linear_velocity, atol=1e-9)
+    end = stop.sample(stop.duration)
+    assert np.linalg.norm(end.linear_velocity) < 1e-9
+    assert s_at <= end.s <= 1.0
+    for t in np.linspace(0, stop.duration, 100):
+        smp = stop.sample(float(t))
+        assert np.linalg.norm(smp.linear_velocity) <= LIMITS.linear_velocity * (1 + 1e-6)
+        assert np.linalg.norm(smp.linear_acceleration) <= LIMITS.linear_acceleration * (1 + 1e-6)
+    # A stop after the end is a stationary trajectory at the goal.
+    done = traj.brake(traj.duration + 1.0)
+    assert done.duration == 0.0
+    np.testing.assert_allclose(done.sample(0.0).position, goal[:3], atol=1e-9)

@@ -1,0 +1,58 @@
+"""``metadp-deploy train --data DIR`` on a real episode store of the data layer."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from metadp_deploy import cli
+
+
+def _episode(name: str, seed: int) -> object:
+    from metadp_deploy.data import CameraStream, Episode
+
+    rng = np.random.default_rng(seed)
+    n, h, w = 12, 128, 128
+    pos = np.stack([0.3 + 0.01 * np.arange(n), 0.05 * np.sin(np.arange(n)), 0.2 + 0.01 * np.arange(n)], 1)
+    quat = np.tile([0.0, 0.0, np.sin(0.2), np.cos(0.2)], (n, 1))
+    opens = np.ones(n, np.float32)
+    opens[n // 2 :] = 0.0
+    keyframes = np.array([0, 3, 6, 11])
+    K = np.array([[100.0, 0, (w - 1) / 2], [0, 100.0, (h - 1) / 2], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [0.4, 0.0, 1.0]
+    rgb = rng.integers(0, 256, (len(keyframes), h, w, 3), dtype=np.uint8)
+    depth = np.round((0.8 + 0.2 * rng.random((len(keyframes), h, w))) * 1000).astype(np.uint16)
+    depth[:, :4, :4] = 0  # invalid pixels → NaN in the point map
+    return Episode(
+        name=name, task="peg-insertion", variation=0, instructions=("insert the peg",), robot="ur3",
+        timestamps=np.arange(n) * 0.1, ee_pose=np.concatenate([pos, quat], 1), gripper_open=opens,
+        gripper_width=np.where(opens > 0, 0.08, 0.02).astype(np.float32), joint_positions=rng.normal(size=(n, 6)),
+        joint_velocities=rng.normal(size=(n, 6)), keyframes=keyframes, image_frames=keyframes,
+        cameras=(CameraStream("front", K, T, rgb, depth, 0.001),), labels=("pre-grasp", "grasp", "raise"),
+    )
+
+
+def test_train_on_an_episode_store(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("metadp_deploy._pointproc")
+    from metadp_deploy.data import EpisodeStore
+
+    store = EpisodeStore(tmp_path / "demos", create=True)
+    for i in range(2):
+        store.write(_episode(f"ep{i}", i))  # type: ignore[arg-type]
+    toml = tmp_path / "run.toml"
+    toml.write_text('preset = "tiny"\n[model]\nimage_size = [128, 128]\nfps_factor = 16\n'
+                    "[train]\nbatch_size = 2\nval_fraction = 0.5\nval_steps = 2\nval_batches = 1\n")
+    out = tmp_path / "run"
+    assert cli.main(["train", "--data", str(tmp_path / "demos"), "--out", str(out), "--config", str(toml),
+                     "--steps", "2", "--no-progress"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["step"] == 2 and result["val"]["count"] == 2  # one batch of the held-out episode
+    cfg = json.loads((out / "checkpoints" / "step-0000002" / "config.json").read_text())["model"]
+    assert cfg["camera_names"] == ["front"] and cfg["image_size"] == [128, 128]
+    assert cfg["workspace_min"][0] == pytest.approx(0.3 - 0.04, abs=1e-6)  # the data's bounds
+    assert "rotate" in cfg["meta_labels"]  # the data layer's vocabulary is covered

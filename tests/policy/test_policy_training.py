@@ -1,0 +1,204 @@
+"""The trainer: one step changes what the meta label does, bit-exact resume, the staged schedule, learning,
+the ``train``/``viz-meta`` commands end to end, and DDP with two gloo processes (slow)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from metadp_deploy import cli
+from metadp_deploy.policy.batch import prepare_batch
+from metadp_deploy.policy.config import RunConfig, StageConfig
+from metadp_deploy.policy.synthetic import SyntheticKeyposeDataset, collate
+from metadp_deploy.policy.training import Trainer, evaluate
+
+from .conftest import make_batch
+
+
+def _run(run: RunConfig, **train: object) -> RunConfig:
+    base = dict(val_every=10_000, ckpt_every=10_000, log_every=1, val_fraction=0.0, batch_size=4)
+    base.update(train)
+    return dataclasses.replace(run, train=dataclasses.replace(run.train, **base))  # type: ignore[arg-type]
+
+
+def test_meta_label_changes_output_after_one_step(
+    tmp_path: Path, tiny_run: RunConfig, dataset: SyntheticKeyposeDataset
+) -> None:
+    trainer = Trainer(_run(tiny_run, steps=1), dataset, tmp_path / "run", collate=collate, progress=False)
+    raw, pb = make_batch(trainer.run.model, dataset, [0, 1, 2, 3])
+    model = trainer.model.eval()
+    with torch.no_grad():
+        ctx = model.encode(*pb.encode_args())
+        t = torch.full((4,), 30)
+        before = [model.head(ctx, pb.x0, model.control(t, torch.full((4,), k))) for k in (0, 2)]
+    torch.testing.assert_close(before[0], before[1], atol=0, rtol=0)  # zero-initialised control module
+    trainer.train_step(raw)
+    model.eval()
+    with torch.no_grad():
+        ctx = model.encode(*pb.encode_args())
+        after = [model.head(ctx, pb.x0, model.control(t, torch.full((4,), k))) for k in (0, 2)]
+    assert float((after[0] - after[1]).abs().max()) > 1e-6
+
+
+def test_resume_equals_uninterrupted_run(tmp_path: Path, tiny_run: RunConfig) -> None:
+    ds = SyntheticKeyposeDataset(3, image_size=(32, 32))
+    run = _run(tiny_run, steps=6, ckpt_every=3, ema_decay=0.9, grad_clip=1.0)
+    run = dataclasses.replace(run, model=dataclasses.replace(run.model, lang_dropout=0.1))
+    full = Trainer(run, ds, tmp_path / "full", collate=collate, progress=False)
+    full.fit()
+    part = Trainer(run, ds, tmp_path / "part", collate=collate, progress=False)
+    part.fit(steps=3)
+    with pytest.raises(ValueError, match="already holds a checkpoint"):
+        Trainer(run, ds, tmp_path / "part", collate=collate, progress=False)
+    resumed = Trainer(run, ds, tmp_path / "part", collate=collate, progress=False, resume=True)
+    assert resumed.step == 3
+    resumed.fit()
+    assert resumed.step == full.step == 6
+    for (name, a), (_, b) in zip(
+        full.model.state_dict().items(), resumed.model.state_dict().items(), strict=True
+    ):
+        assert torch.equal(a, b), name
+    assert full.ema is not None and resumed.ema is not None
+    assert all(torch.equal(full.ema[k], resumed.ema[k]) for k in full.ema)
+    sa, sb = full.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
+    assert all(torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"]) for k in sa)
+    rows = (tmp_path / "part" / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("step,split,loss") and len(rows) == 1 + 6
+
+
+def test_staged_schedule_trains_task_subsets_and_snapshots_meta(
+    tmp_path: Path, tiny_run: RunConfig, dataset: SyntheticKeyposeDataset
+) -> None:
+    stages = (StageConfig(("pick_block",), 2), StageConfig(("lift_block",), 2))
+    trainer = Trainer(
+        _run(tiny_run, stages=stages, ckpt_every=2), dataset, tmp_path / "dt", collate=collate, progress=False
+    )
+    pick = {i for i in range(len(dataset)) if dataset.task_of(i) == "pick_block"}
+    assert set(trainer._stage_indices[0]) == pick
+    assert set(trainer._stage_indices[1]) == set(range(len(dataset)))  # cumulative
+    trainer.fit()
+    assert trainer.step == 4
+    assert set(trainer.snapshots) == {"init", "stage-0", "stage-1"}
+    assert not torch.equal(trainer.snapshots["init"], trainer.snapshots["stage-1"])
+    with pytest.raises(ValueError, match=r"stages\[0\].tasks"):
+        Trainer(
+            _run(tiny_run, stages=(StageConfig(("push",), 1),)), dataset, tmp_path / "bad", collate=collate
+        )
+
+
+def test_training_reduces_the_error_quickly(tmp_path: Path, tiny_run: RunConfig) -> None:
+    ds = SyntheticKeyposeDataset(1, image_size=(32, 32))
+    trainer = Trainer(
+        _run(tiny_run, steps=150, batch_size=4), ds, tmp_path / "fast", collate=collate, progress=False
+    )
+    # each keypose 4 times: the loss is then averaged over 4 noise draws per item
+    pb = prepare_batch(
+        collate([ds[i % len(ds)] for i in range(4 * len(ds))]), trainer.run.model, trainer.bank
+    )
+
+    def err() -> float:
+        return evaluate(
+            trainer.model,
+            trainer.diffusion,
+            [pb],
+            sampler="ddim",
+            steps=10,
+            seed=0,
+            loss_cfg=trainer.run.loss,
+        ).loss
+
+    before = err()
+    trainer.fit()
+    after = err()
+    assert after < 0.92 * before, (before, after)  # 0.86 here; an untrained or broken step stays near 1
+
+
+@pytest.mark.slow
+def test_overfit_tiny_dataset_position_error_bound(tmp_path: Path, tiny_run: RunConfig) -> None:
+    """1500 steps on 2 synthetic episodes (8 keyposes): mean position error under 120 mm (workspace 1 m)."""
+    ds = SyntheticKeyposeDataset(2, image_size=(32, 32))
+    trainer = Trainer(
+        _run(tiny_run, steps=1500, batch_size=8), ds, tmp_path / "overfit", collate=collate, progress=False
+    )
+    pb = prepare_batch(collate([ds[i] for i in range(len(ds))]), trainer.run.model, trainer.bank)
+    trainer.fit()
+    m = evaluate(
+        trainer.model, trainer.diffusion, [pb], sampler="ddim", steps=10, seed=0, loss_cfg=trainer.run.loss
+    )
+    assert m.pos_err_mm < 120.0, m
+    assert m.open_acc == 1.0, m
+
+
+def test_train_and_viz_meta_commands_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    toml = tmp_path / "run.toml"
+    toml.write_text(
+        'preset = "tiny"\n[train]\nval_every = 2\nckpt_every = 2\nval_fraction = 0.34\n'
+        "batch_size = 4\nval_steps = 3\nlog_every = 1\n[model]\nfps_factor = 8\n"
+    )
+    base = [
+        "train",
+        "--data",
+        "synthetic:3:pick_block,lift_block",
+        "--out",
+        str(out),
+        "--config",
+        str(toml),
+        "--no-progress",
+    ]
+    assert cli.main([*base, "--steps", "2"]) == 0
+    first = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert first["step"] == 2 and set(first["val"]) >= {"pos_err_mm", "rot_err_deg", "open_acc"}
+    assert cli.main([*base, "--steps", "4", "--resume"]) == 0
+    second = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert second["step"] == 4
+    cfg = json.loads((out / "checkpoints" / "step-0000004" / "config.json").read_text())
+    assert cfg["model"]["fps_factor"] == 8 and cfg["step"] == 4
+    metrics = (out / "metrics.csv").read_text()
+    assert ",val," in metrics and metrics.count(",train,") == 4
+    png = tmp_path / "meta.png"
+    assert cli.main(["viz-meta", str(out), "--out", str(png)]) == 0
+    viz = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert png.stat().st_size > 1000 and viz["panels"][0] == "init" and len(viz["labels"]) == 4
+    # bad input ends the command with an error, not a traceback
+    assert cli.main(["train", "--data", "synthetic:x", "--out", str(tmp_path / "x"), "--preset", "tiny"]) == 1
+    assert cli.main(["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "y")]) == 1
+
+
+@pytest.mark.slow
+def test_ddp_two_gloo_processes(tmp_path: Path) -> None:
+    env = dict(os.environ, OMP_NUM_THREADS="1", CUDA_VISIBLE_DEVICES="")
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc-per-node",
+        "2",
+        "-m",
+        "metadp_deploy.cli",
+        "train",
+        "--data",
+        "synthetic:4",
+        "--preset",
+        "tiny",
+        "--out",
+        str(tmp_path / "ddp"),
+        "--steps",
+        "4",
+        "--batch-size",
+        "2",
+        "--no-progress",
+    ]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240, check=False)
+    assert res.returncode == 0, res.stderr[-3000:]
+    result = json.loads(res.stdout.strip().splitlines()[-1])
+    assert result["step"] == 4
+    assert (tmp_path / "ddp" / "checkpoints" / "step-0000004" / "model.safetensors").is_file()

@@ -1,0 +1,89 @@
+"""Demo generation: store format, dataset loading, resumability, determinism, the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from metadp_deploy.sim.demos import MANIFEST, DemoConfig, episode_name, generate_demos
+
+pytestmark = pytest.mark.sim
+
+
+def test_cli_generate_resume_and_load(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from metadp_deploy import cli
+    from metadp_deploy.data import EpisodeStore
+
+    out = tmp_path / "peg"
+    args = ["sim-demos", "--task", "peg-insertion", "--robot", "sim-ur3", "--out", str(out), "--seed", "3"]
+    assert cli.main([*args, "--episodes", "1", "--no-progress"]) == 0
+    assert "1/1 episodes (1 written" in capsys.readouterr().out
+    # asking for more adds only the missing one; a rerun skips everything
+    more = generate_demos(DemoConfig(task="peg-insertion", out=out, episodes=2, seed=3), progress=False)
+    assert more.written == 1 and more.skipped == 1
+    again = generate_demos(DemoConfig(task="peg-insertion", out=out, episodes=2, seed=3), progress=False)
+    assert again.written == 0 and again.skipped == 2
+    store = EpisodeStore(out)
+    assert store.names() == [episode_name("peg-insertion", 3, i) for i in range(2)]
+    ep = store.read(store.names()[0])
+    assert (
+        ep.task == "peg-insertion"
+        and ep.robot == "ur3"
+        and ep.instructions[0] == "insert the peg into the hole"
+    )
+    assert ep.labels == ("pre-grasp", "grasp", "raise", "pre-release", "release")
+    cam = ep.camera("front")
+    assert cam.rgb.shape[1:] == (480, 640, 3) and cam.depth is not None and cam.depth.dtype == np.uint16
+    torch = pytest.importorskip("torch")
+    from metadp_deploy.data.dataset import KeyposeDataset
+
+    ds = KeyposeDataset(out)
+    assert len(ds) == 2 * 5
+    sample = ds[0]
+    assert sample["meta_label"] == "pre-grasp" and sample["task"] == "peg-insertion"
+    assert isinstance(sample["rgb"], torch.Tensor) and sample["rgb"].shape[0] == 1
+    assert np.isfinite(sample["pcd"].numpy()).mean() > 0.9
+
+
+def test_rollouts_are_deterministic() -> None:
+    from metadp_deploy.sim.env import TwinEnv
+
+    runs = []
+    for _ in range(2):
+        with TwinEnv("peg-insertion") as env:  # a fresh world per episode, as the generator does
+            env.reset(seed=9, variation=0)
+            runs.append(env.run_expert(images=False))
+    a, b = runs
+    assert a.success and b.success
+    np.testing.assert_array_equal(np.stack(a.q), np.stack(b.q))
+    assert a.keyframes == b.keyframes
+
+
+def test_failures_are_dropped_counted_and_remembered(tmp_path: Path) -> None:
+    from metadp_deploy.data import EpisodeStore
+
+    out = tmp_path / "s"
+    EpisodeStore(out, create=True)
+    (out / MANIFEST).write_text(json.dumps({"failed": {episode_name("peg-insertion", 0, 0): "earlier run"}}))
+    report = generate_demos(DemoConfig(task="peg-insertion", out=out, episodes=1), progress=False)
+    assert report.failed_before == 1 and report.written == 1
+    assert EpisodeStore(out).names() == [episode_name("peg-insertion", 0, 1)]  # index 0 was skipped
+
+
+def test_config_and_cli_errors(tmp_path: Path) -> None:
+    from metadp_deploy import cli
+
+    with pytest.raises(ValueError, match="unknown task"):
+        DemoConfig(task="nope", out=tmp_path, episodes=1)
+    with pytest.raises(ValueError, match="defined for 'sim-panda'"):
+        DemoConfig(task="open-drawer", robot="sim-ur3", out=tmp_path, episodes=1)
+    with pytest.raises(ValueError, match="episodes"):
+        DemoConfig(task="open-drawer", out=tmp_path, episodes=0)
+    bad_variation = ["sim-demos", "--task", "open-drawer", "--episodes", "1", "--out", str(tmp_path / "d")]
+    assert cli.main([*bad_variation, "--variation", "7"]) == 1
+    assert not (tmp_path / "d").exists()  # nothing was written
+    with pytest.raises(SystemExit):
+        cli.main(["sim-demos", "--task", "fold", "--episodes", "1", "--out", str(tmp_path / "e")])
