@@ -7,7 +7,9 @@ Everything is measured side by side in one run on synthetic episodes of the pape
 
 1. store: write and full-read throughput, size on disk, for our codec (Blosc zstd + bit-shuffle) vs no
    compression (the ratio is the price of compression);
-2. dataset: samples/s for ``num_workers`` in the given list, with and without augmentation.
+2. dataset, in the main process: CPU time per sample (robust to other load on the machine), with the direct
+   chunk reader vs plain zarr reads, with and without augmentation;
+3. dataset through a DataLoader: wall-clock samples/s for ``num_workers`` in the given list.
 """
 
 from __future__ import annotations
@@ -89,7 +91,10 @@ def bench_store(root: Path, episodes: list[Any], compressed: bool) -> dict[str, 
     for name in store.names():
         store.read(name)
     t_read = time.perf_counter() - t0
-    raw = sum(sum(c.rgb.nbytes + (c.depth.nbytes if c.depth is not None else 0) for c in e.cameras) for e in episodes)
+    raw = sum(
+        sum(c.rgb.nbytes + (c.depth.nbytes if c.depth is not None else 0) for c in e.cameras)
+        for e in episodes
+    )
     return {
         "write_ep_per_s": len(episodes) / t_write,
         "read_ep_per_s": len(episodes) / t_read,
@@ -99,7 +104,9 @@ def bench_store(root: Path, episodes: list[Any], compressed: bool) -> dict[str, 
     }
 
 
-def bench_dataset(root: Path, workers: int, augment: bool, seconds: float, image_size: int) -> dict[str, float]:
+def bench_dataset(
+    root: Path, workers: int, augment: bool, seconds: float, image_size: int
+) -> dict[str, float]:
     import torch
     from torch.utils.data import DataLoader
 
@@ -134,16 +141,48 @@ def bench_dataset(root: Path, workers: int, augment: bool, seconds: float, image
     return {"samples_per_s": n / dt, "median_batch_rate": statistics.median(rates) if rates else 0.0}
 
 
+def bench_cpu(root: Path, augment: bool, fast: bool, samples: int) -> dict[str, float]:
+    """CPU milliseconds per sample in this process (``time.process_time``), single-threaded torch."""
+    import torch
+
+    import metadp_deploy.data.store as store_mod
+    from metadp_deploy.data.dataset import DatasetConfig, KeyposeDataset
+    from metadp_deploy.pointcloud import set_num_threads
+
+    torch.set_num_threads(1)
+    set_num_threads(1)
+    real = store_mod._ChunkFile.probe
+    if not fast:
+        store_mod._ChunkFile.probe = classmethod(lambda cls, folder: None)  # type: ignore[method-assign,assignment]
+    try:
+        ds = KeyposeDataset(root, DatasetConfig(image_size=256, augment=augment))
+        ds[0]
+        c0, t0 = time.process_time(), time.perf_counter()
+        for i in range(samples):
+            ds[i % len(ds)]
+        cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    finally:
+        store_mod._ChunkFile.probe = real  # type: ignore[method-assign]
+        set_num_threads(None)
+    return {"cpu_ms_per_sample": 1000 * cpu / samples, "wall_ms_per_sample": 1000 * wall / samples}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2, 4])
     ap.add_argument("--seconds", type=float, default=6.0, help="measuring time per dataset configuration")
+    ap.add_argument("--cpu-samples", type=int, default=40, help="samples for the CPU-time measurement")
     ap.add_argument("--out", type=Path, help="write the results as JSON")
     args = ap.parse_args(argv)
 
     setups = {
-        "paper 4x256²": [("front", 256, 256), ("left_shoulder", 256, 256), ("right_shoulder", 256, 256), ("wrist", 256, 256)],
+        "paper 4x256²": [
+            ("front", 256, 256),
+            ("left_shoulder", 256, 256),
+            ("right_shoulder", 256, 256),
+            ("wrist", 256, 256),
+        ],
         "real 1x640x480→256": [("front", 480, 640)],
     }
     results: dict[str, Any] = {
@@ -160,6 +199,11 @@ def main(argv: list[str] | None = None) -> int:
                 r[f"store {key}"] = bench_store(tmp / f"{label}-{key}".replace(" ", "_"), eps, compressed)
                 print(label, key, r[f"store {key}"], flush=True)
             root = tmp / f"{label}-blosc-zstd".replace(" ", "_")
+            for augment in (False, True):
+                for fast in (True, False):
+                    k = f"cpu augment={augment} reader={'direct' if fast else 'zarr'}"
+                    r[k] = bench_cpu(root, augment, fast, args.cpu_samples)
+                    print(label, k, r[k], flush=True)
             for augment in (False, True):
                 for w in args.workers:
                     k = f"dataset workers={w} augment={augment}"

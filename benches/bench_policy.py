@@ -33,10 +33,14 @@ import sys
 import time
 from typing import Any
 
-CONFIGS = {
-    # the paper: width 120, 4 cameras at 256x256, frozen CLIP RN50 (random weights: no file is needed for timing)
-    "paper": {"preset": "paper", "cameras": ("left_shoulder", "right_shoulder", "wrist", "front"), "size": 256,
-              "train_batch": 2},
+CONFIGS: dict[str, dict[str, Any]] = {
+    # the paper: width 120, 4 cameras at 256x256, frozen CLIP RN50 (random weights: no file needed for timing)
+    "paper": {
+        "preset": "paper",
+        "cameras": ("left_shoulder", "right_shoulder", "wrist", "front"),
+        "size": 256,
+        "train_batch": 2,
+    },
     # the shipped CPU configuration
     "cpu-small": {"preset": "cpu-small", "cameras": ("front",), "size": 128, "train_batch": 8},
 }
@@ -45,9 +49,9 @@ CONFIGS = {
 def _inputs(cfg: Any, device: str) -> tuple[Any, ...]:
     import torch
 
+    from metadp_deploy.policy.batch import prepare_batch
     from metadp_deploy.policy.language import InstructionBank
     from metadp_deploy.policy.synthetic import SyntheticKeyposeDataset, collate
-    from metadp_deploy.policy.batch import prepare_batch
 
     ds = SyntheticKeyposeDataset(1, image_size=cfg.image_size, camera_names=cfg.camera_names)
     bank = InstructionBank(dataclasses.replace(cfg.language, kind="hash"))
@@ -64,24 +68,41 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def _time_chain(model: Any, diffusion: Any, args: tuple[Any, ...], mode: str, sampler: str, steps: int,
-                device: str, repeat: int) -> tuple[float, Any]:
+def _chain_once(
+    model: Any, diffusion: Any, args: tuple[Any, ...], mode: str, sampler: str, steps: int, device: str
+) -> tuple[float, Any]:
     import torch
 
-    best = float("inf")
-    out = None
+    gen = torch.Generator().manual_seed(0)
+    _sync(device)
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        ctx = None if mode == "naive" else model.encode(*args[:5])
+        res = diffusion.sample(
+            model, ctx, args[5], generator=gen, sampler=sampler, steps=steps, mode=mode, encode_args=args[:5]
+        )
+    _sync(device)
+    return time.perf_counter() - t0, torch.cat([res.pos, res.rot6d, res.open_logit[:, None]], dim=1)
+
+
+def _compare(
+    model: Any,
+    diffusion: Any,
+    args: tuple[Any, ...],
+    modes: tuple[str, ...],
+    sampler: str,
+    steps: int,
+    device: str,
+    repeat: int,
+) -> dict[str, tuple[float, Any]]:
+    """Best-of-``repeat`` time per mode, the modes interleaved (a shared machine's load hits them alike)."""
+    best: dict[str, tuple[float, Any]] = {}
     for _ in range(repeat):
-        gen = torch.Generator().manual_seed(0)
-        _sync(device)
-        t0 = time.perf_counter()
-        with torch.inference_mode():
-            ctx = None if mode == "naive" else model.encode(*args[:5])
-            res = diffusion.sample(model, ctx, args[5], generator=gen, sampler=sampler, steps=steps, mode=mode,
-                                   encode_args=args[:5])
-        _sync(device)
-        best = min(best, time.perf_counter() - t0)
-        out = torch.cat([res.pos, res.rot6d, res.open_logit[:, None]], dim=1)
-    return best, out
+        for mode in modes:
+            dt, out = _chain_once(model, diffusion, args, mode, sampler, steps, device)
+            if mode not in best or dt < best[mode][0]:
+                best[mode] = (dt, out)
+    return best
 
 
 def run_one(name: str, opts: argparse.Namespace) -> dict[str, Any]:
@@ -93,9 +114,13 @@ def run_one(name: str, opts: argparse.Namespace) -> dict[str, Any]:
 
     spec = CONFIGS[name]
     run = preset(spec["preset"])
-    model_cfg = dataclasses.replace(run.model, camera_names=spec["cameras"], image_size=(spec["size"], spec["size"]))
+    model_cfg = dataclasses.replace(
+        run.model, camera_names=spec["cameras"], image_size=(spec["size"], spec["size"])
+    )
     if model_cfg.backbone.kind == "clip_rn50":
-        model_cfg = dataclasses.replace(model_cfg, backbone=BackboneConfig(kind="clip_rn50", random_init=True))
+        model_cfg = dataclasses.replace(
+            model_cfg, backbone=BackboneConfig(kind="clip_rn50", random_init=True)
+        )
     device = opts.device
     torch.manual_seed(0)
     model = MetaDPModel(model_cfg).to(device).eval()
@@ -105,10 +130,16 @@ def run_one(name: str, opts: argparse.Namespace) -> dict[str, Any]:
             model.control.meta_film.weight.normal_(0, 0.02)
     diffusion = Diffusion(model_cfg.diffusion)
     args = _inputs(model_cfg, device)
-    result: dict[str, Any] = {"config": name, "device": device, "width": model_cfg.width,
-                              "cameras": len(model_cfg.camera_names), "image": spec["size"],
-                              "tokens": len(model_cfg.camera_names) * model_cfg.tokens_per_camera,
-                              "params_trainable": model.num_parameters(), "params_total": model.num_parameters(False)}
+    result: dict[str, Any] = {
+        "config": name,
+        "device": device,
+        "width": model_cfg.width,
+        "cameras": len(model_cfg.camera_names),
+        "image": spec["size"],
+        "tokens": len(model_cfg.camera_names) * model_cfg.tokens_per_camera,
+        "params_trainable": model.num_parameters(),
+        "params_total": model.num_parameters(False),
+    }
     with torch.inference_mode():
         model.encode(*args[:5])  # warm-up
         _sync(device)
@@ -117,21 +148,26 @@ def run_one(name: str, opts: argparse.Namespace) -> dict[str, Any]:
             model.encode(*args[:5])
         _sync(device)
         result["encode_s"] = (time.perf_counter() - t0) / opts.repeat
-    chains = [("ddpm", opts.steps), ("ddim", 10)]
-    for sampler, steps in chains:
-        t_c, out_c = _time_chain(model, diffusion, args, "cached", sampler, steps, device, opts.repeat)
-        t_u, out_u = _time_chain(model, diffusion, args, "uncached", sampler, steps, device, opts.repeat)
+    for sampler, steps in (("ddpm", opts.steps), ("ddim", 10)):
+        best = _compare(model, diffusion, args, ("cached", "uncached"), sampler, steps, device, opts.repeat)
         key = f"{sampler}{steps}"
-        result[f"{key}_cached_s"] = t_c
-        result[f"{key}_uncached_s"] = t_u
-        result[f"{key}_maxdiff_uncached"] = float((out_c - out_u).abs().max())
-    # the naive chain re-encodes every step; time it (and the other two) at --naive-steps for a fair ratio
+        result[f"{key}_cached_s"] = best["cached"][0]
+        result[f"{key}_uncached_s"] = best["uncached"][0]
+        result[f"{key}_maxdiff_uncached"] = float((best["cached"][1] - best["uncached"][1]).abs().max())
+    # the naive chain re-encodes every step; time all three at --naive-steps DDPM steps for a fair ratio
     n = opts.naive_steps
-    t_n, out_n = _time_chain(model, diffusion, args, "naive", "ddpm", n, device, 1)
-    t_c, out_c = _time_chain(model, diffusion, args, "cached", "ddpm", n, device, opts.repeat)
-    t_u, out_u = _time_chain(model, diffusion, args, "uncached", "ddpm", n, device, opts.repeat)
-    result.update({"naive_steps": n, "naive_s": t_n, "naive_cached_s": t_c, "naive_uncached_s": t_u,
-                   "naive_maxdiff": float((out_c - out_n).abs().max())})
+    best = _compare(
+        model, diffusion, args, ("cached", "uncached", "naive"), "ddpm", n, device, max(1, opts.repeat // 2)
+    )
+    result.update(
+        {
+            "naive_steps": n,
+            "naive_s": best["naive"][0],
+            "naive_cached_s": best["cached"][0],
+            "naive_uncached_s": best["uncached"][0],
+            "naive_maxdiff": float((best["cached"][1] - best["naive"][1]).abs().max()),
+        }
+    )
     # training steps/s (one process)
     result.update(_train_speed(model_cfg, run, spec["train_batch"], device, opts.train_steps))
     if device.startswith("cuda"):
@@ -149,13 +185,25 @@ def _train_speed(model_cfg: Any, run: Any, batch: int, device: str, steps: int) 
     from metadp_deploy.policy.synthetic import SyntheticKeyposeDataset, collate
     from metadp_deploy.policy.training import Trainer
 
-    ds = SyntheticKeyposeDataset(max(2, batch), image_size=model_cfg.image_size, camera_names=model_cfg.camera_names)
-    cfg = dataclasses.replace(model_cfg, language=dataclasses.replace(model_cfg.language, kind="hash", dim=16)
-                              if model_cfg.language.kind != "hash" else model_cfg.language)
+    ds = SyntheticKeyposeDataset(
+        max(2, batch), image_size=model_cfg.image_size, camera_names=model_cfg.camera_names
+    )
+    cfg = dataclasses.replace(
+        model_cfg,
+        language=dataclasses.replace(model_cfg.language, kind="hash", dim=16)
+        if model_cfg.language.kind != "hash"
+        else model_cfg.language,
+    )
     tr_cfg = dataclasses.replace(run.train, batch_size=batch, val_fraction=0.0, steps=steps + 1)
     with tempfile.TemporaryDirectory() as tmp:
-        trainer = Trainer(dataclasses.replace(run, model=cfg, train=tr_cfg), ds, tmp, collate=collate,
-                          device=device, progress=False)
+        trainer = Trainer(
+            dataclasses.replace(run, model=cfg, train=tr_cfg),
+            ds,
+            tmp,
+            collate=collate,
+            device=device,
+            progress=False,
+        )
         batches = [collate([ds[i % len(ds)] for i in range(batch)])]
         trainer.train_step(batches[0])  # warm-up
         _sync(device)
@@ -171,9 +219,14 @@ def _train_speed(model_cfg: Any, run: Any, batch: int, device: str, steps: int) 
 def _machine() -> dict[str, Any]:
     import torch
 
-    info: dict[str, Any] = {"python": platform.python_version(), "torch": torch.__version__,
-                            "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                            "threads": torch.get_num_threads(), "load_avg": os.getloadavg()}
+    info: dict[str, Any] = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "threads": torch.get_num_threads(),
+        "load_avg": os.getloadavg(),
+    }
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(0)
     return info
@@ -184,7 +237,9 @@ def main() -> int:
     parser.add_argument("--configs", default="paper,cpu-small", help="comma list of " + ",".join(CONFIGS))
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--steps", type=int, default=100, help="DDPM steps of the full chain")
-    parser.add_argument("--naive-steps", type=int, default=10, help="steps of the naive (re-encoding) comparison")
+    parser.add_argument(
+        "--naive-steps", type=int, default=10, help="steps of the naive (re-encoding) comparison"
+    )
     parser.add_argument("--repeat", type=int, default=2, help="repetitions (best time is kept)")
     parser.add_argument("--train-steps", type=int, default=5)
     parser.add_argument("--json", help="write the results here")
@@ -193,13 +248,26 @@ def main() -> int:
     if opts.one:
         sys.stdout.write(json.dumps(run_one(opts.one, opts)) + "\n")
         return 0
-    results = {"machine": _machine(), "runs": []}
+    results: dict[str, Any] = {"machine": _machine(), "runs": []}
     for name in opts.configs.split(","):
         if name not in CONFIGS:
             parser.error(f"--configs: unknown {name!r}")
-        cmd = [sys.executable, __file__, "--one", name, "--device", opts.device, "--steps", str(opts.steps),
-               "--naive-steps", str(opts.naive_steps), "--repeat", str(opts.repeat),
-               "--train-steps", str(opts.train_steps)]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--one",
+            name,
+            "--device",
+            opts.device,
+            "--steps",
+            str(opts.steps),
+            "--naive-steps",
+            str(opts.naive_steps),
+            "--repeat",
+            str(opts.repeat),
+            "--train-steps",
+            str(opts.train_steps),
+        ]
         res = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if res.returncode != 0:
             sys.stderr.write(res.stderr)

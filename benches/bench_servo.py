@@ -187,7 +187,8 @@ def row(r: dict[str, Any]) -> str:
     return (
         f"| {r['rate_hz']:.0f} Hz | {r['load_procs']} | {r['mode']}{' +cb' if r['callback'] else ''} | "
         f"{la['p50']:.3f} / {la['p99']:.3f} / {la['max']:.2f} | {ji['p99']:.3f} / {ji['max']:.2f} | "
-        f"{lt['p50']:.3f} / {lt['p99']:.3f} | {r['host_missed_periods']} | {r['controller_missed_servo_cycles']} "
+        f"{lt['p50']:.3f} / {lt['p99']:.3f} | {r['host_missed_periods']} | "
+        f"{r['controller_missed_servo_cycles']} "
         f"/ {r['controller_cycles']} | {r['loadavg_1min_before']:.1f} |"
         + (f" ABORTED {r['aborted']}" if r["aborted"] else "")
     )
@@ -201,11 +202,15 @@ HEADER = (
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=60.0, help="measured seconds per case (after 2 s warm-up)")
+    ap.add_argument(
+        "--seconds", type=float, default=60.0, help="measured seconds per case (after 2 s warm-up)"
+    )
     ap.add_argument("--rates", default="125,500", help="comma list of 125 and/or 500")
     ap.add_argument("--loads", default="0,1", help="comma list of busy-process counts beside the client")
     ap.add_argument("--modes", default="block,spinfifo", help=f"comma list of {list(MODES)}")
-    ap.add_argument("--callback", action="store_true", help="also run each case with the planner in the servo thread")
+    ap.add_argument(
+        "--callback", action="store_true", help="also run each case with the planner in the servo thread"
+    )
     ap.add_argument("--zero-miss", action="store_true", help="10 minutes at 500 Hz, idle, mode spinfifo")
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("ur_results.json"))
     args = ap.parse_args()

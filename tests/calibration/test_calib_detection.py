@@ -14,6 +14,7 @@ from metadp_deploy.calibration.detection import (
     Detection,
     PnPGate,
     ViewRejected,
+    calibrate_intrinsics,
     estimate_board_pose,
 )
 from metadp_deploy.calibration.geometry import euler_xyz_to_matrix, make_transform, transform_error
@@ -97,3 +98,31 @@ def test_bad_intrinsics_and_image_are_errors() -> None:
     d = Detection(np.arange(12, dtype=np.int32), np.zeros((12, 2)), spec.corner_points()[:12], 6)
     with pytest.raises(ValueError, match="K: expected a finite 3x3"):
         estimate_board_pose(d, np.eye(2), np.zeros(5), spec)
+
+
+def test_intrinsics_from_board_views() -> None:
+    spec = BoardSpec()
+    r = SyntheticBoardRenderer(spec, K, (640, 480), noise_std=0.5)
+    det = BoardDetector(spec)
+    rng = np.random.default_rng(4)
+    dets: list[Detection] = []
+    while len(dets) < 12:
+        rx, ry, rz = rng.uniform(-35, 35, 3)
+        d = det.detect(r.render(_pose(rx, ry, rz, z=float(rng.uniform(0.55, 0.8)))))
+        if d is not None:
+            dets.append(d)
+    K_est, dist, rms = calibrate_intrinsics(dets, (640, 480))
+    assert rms < 0.3
+    assert np.allclose(K_est[[0, 1], [0, 1]], [615.0, 615.0], rtol=5e-3)
+    assert np.allclose(K_est[:2, 2], [319.5, 239.5], atol=2.0)
+    assert dist.shape == (5,)
+    # inside the area the views covered, the fitted distortion moves no pixel by more than 1 px
+    import cv2
+
+    edge = np.array(
+        [[[160.0, 120.0]], [[480.0, 120.0]], [[160.0, 360.0]], [[480.0, 360.0]], [[320.0, 120.0]]]
+    )
+    und = cv2.undistortPoints(edge, K_est, dist, P=K_est).reshape(-1, 2)
+    assert float(np.abs(und - edge.reshape(-1, 2)).max()) < 1.0
+    with pytest.raises(ValueError, match="need at least 8 views"):
+        calibrate_intrinsics(dets[:3], (640, 480))

@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from metadp_deploy.calibration.geometry import transform_error
+from metadp_deploy.calibration.geometry import pose_to_matrix, transform_error
 from metadp_deploy.calibration.handeye import CalibrationError, DegeneratePoseSetError, HandEyeSolution, Mode
 from metadp_deploy.calibration.moves import move_joints
 from metadp_deploy.calibration.poses import PoseGenConfig
@@ -65,11 +65,24 @@ def test_twin_calibration_accuracy_25_poses(mode: Mode, tmp_path: Path) -> None:
         assert math.degrees(dr) <= 0.1, f"{mode}: camera rotation error {math.degrees(dr):.4f} deg"
         assert len(captured.views) >= 20
         cal = build_calibration(
-            solution, captured, intr, scene.spec, camera=scene.camera.name, robot="sim-ur3"
+            solution,
+            captured,
+            intr,
+            scene.spec,
+            camera=scene.camera.name,
+            robot="sim-ur3",
+            T_flange_tcp=scene.T_flange_tcp,
         )
         path = save_calibration(tmp_path / "rig.yaml", cal)
         back = load_calibration(path, expected_camera=scene.camera.name)
         assert np.array_equal(back.T_camera, cal.T_camera)
+        # what the runtime computes from the file matches the twin camera's true pose in the world
+        T_tcp = pose_to_matrix(scene.robot.read_state().tcp_pose)
+        T_world_cam = scene.camera.camera.T_world_cam
+        dt, dr = transform_error(back.T_base_cam(None if mode == "eye-to-hand" else T_tcp), T_world_cam)
+        assert dt <= 1.0e-3 and math.degrees(dr) <= 0.1
+        if mode == "eye-in-hand":  # stored in the flange frame, not the TCP frame
+            assert not np.allclose(back.T_camera, solution.T_camera)
         # re-measure on fresh views: the chain reprojects the corners to within a pixel
         report = check_calibration(
             back,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import dataclasses
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
@@ -49,7 +49,7 @@ def with_model(cfg: ModelConfig, **changes: Any) -> ModelConfig:
 
 
 @pytest.fixture(autouse=True)
-def _one_torch_thread() -> Any:
+def _one_torch_thread() -> Iterator[None]:
     """Tiny models run far faster on one thread, above all on a shared, oversubscribed CPU."""
     before = torch.get_num_threads()
     torch.set_num_threads(1)

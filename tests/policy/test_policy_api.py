@@ -26,8 +26,6 @@ from metadp_deploy.policy.language import InstructionBank
 from metadp_deploy.policy.model import MetaDPModel
 from metadp_deploy.policy.synthetic import SyntheticKeyposeDataset
 
-from .conftest import with_model
-
 
 def _observation(ds: SyntheticKeyposeDataset, i: int = 0) -> tuple[Observation, np.ndarray]:
     item = ds[i]
@@ -96,7 +94,7 @@ def test_seed_and_reset_make_predictions_reproducible(
 def test_known_instruction_needs_no_language_model(
     tmp_path: Path, tiny_cfg: ModelConfig, dataset: SyntheticKeyposeDataset
 ) -> None:
-    cfg = with_model(tiny_cfg, language=LanguageConfig(kind="minilm"))
+    cfg = dataclasses.replace(tiny_cfg, language=LanguageConfig(kind="minilm"))
     folder = _save(tmp_path, cfg, {"insert the peg": torch.randn(6, 384)})
     policy = MetaDPPolicy.from_checkpoint(folder)
     obs, ee = _observation(dataset)
@@ -111,7 +109,7 @@ def test_unknown_instruction_without_encoder(
     from metadp_deploy.policy.language import save_embeddings
 
     save_embeddings(emb, {"lift the green block": torch.randn(4, 16)})
-    cfg = with_model(tiny_cfg, language=LanguageConfig(kind="precomputed", path=str(emb), dim=16))
+    cfg = dataclasses.replace(tiny_cfg, language=LanguageConfig(kind="precomputed", path=str(emb), dim=16))
     policy = MetaDPPolicy.from_checkpoint(_save(tmp_path, cfg))
     obs, ee = _observation(dataset)
     policy.predict(obs, ee, "grasp", "lift the green block", steps=1, sampler="ddim", seed=0)
@@ -178,7 +176,7 @@ def test_config_weight_mismatch_is_detected(tmp_path: Path, tiny_cfg: ModelConfi
     cfg["model"]["width"] = 30
     cfg["model"]["heads"] = 3
     (folder / "config.json").write_text(json.dumps(cfg))
-    with pytest.raises(CheckpointError, match="do not match the model config.*wrong shape"):
+    with pytest.raises(CheckpointError, match=r"do not match the model config.*wrong shape"):
         MetaDPPolicy.from_checkpoint(folder)
     cfg["model"] = to_dict(dataclasses.replace(tiny_cfg, use_ee_token=False))
     (folder / "config.json").write_text(json.dumps(cfg))
@@ -186,7 +184,7 @@ def test_config_weight_mismatch_is_detected(tmp_path: Path, tiny_cfg: ModelConfi
         MetaDPPolicy.from_checkpoint(folder)
     cfg["model"]["width"] = "wide"
     (folder / "config.json").write_text(json.dumps(cfg))
-    with pytest.raises(CheckpointError, match="model.width"):
+    with pytest.raises(CheckpointError, match=r"model\.width"):
         load_checkpoint(folder)
     with pytest.raises(CheckpointError, match="neither a checkpoint"):
         load_checkpoint(tmp_path / "missing")
@@ -197,12 +195,11 @@ def test_checkpoint_write_is_atomic(
 ) -> None:
     folder = _save(tmp_path, tiny_cfg)
     before = (folder / "model.safetensors").read_bytes()
-    import metadp_deploy.policy.checkpoint as ck
 
     def boom(*args: object, **kwargs: object) -> None:
         raise OSError("disk full")
 
-    monkeypatch.setattr(ck.torch, "save", boom)
+    monkeypatch.setattr(torch, "save", boom)
     with pytest.raises(OSError, match="disk full"):
         save_checkpoint(folder, {"model": to_dict(tiny_cfg)}, {}, {}, trainer_state={"x": 1})
     assert (folder / "model.safetensors").read_bytes() == before  # the old checkpoint is intact

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -37,7 +38,7 @@ def test_bank_caches_and_pads() -> None:
     with pytest.raises(UnknownInstructionError, match="empty"):
         bank.batch(["  "])
     with pytest.raises(TypeError, match="str"):
-        bank.batch("one")  # type: ignore[arg-type]
+        bank.batch("one")
 
 
 def test_precomputed_embeddings_file(tmp_path: Path) -> None:
@@ -47,7 +48,7 @@ def test_precomputed_embeddings_file(tmp_path: Path) -> None:
     loaded = load_embeddings(path)
     assert set(loaded) == set(table) and torch.equal(loaded["close the jar"], table["close the jar"])
     bank = InstructionBank(LanguageConfig(kind="precomputed", path=str(path), dim=8))
-    emb, mask = bank.batch(["open the drawer"])
+    emb, _ = bank.batch(["open the drawer"])
     torch.testing.assert_close(emb[0], table["open the drawer"])
     with pytest.raises(UnknownInstructionError, match="not in the embeddings file"):
         bank.batch(["stack the cups"])
@@ -76,3 +77,41 @@ def test_minilm_really_loads_offline() -> None:
     again = enc.encode(["insert the peg into the hole"])[0]
     torch.testing.assert_close(again, a)
     assert "sentence_transformers" in sys.modules
+
+
+def _tiny_clip_text_model(folder: Path) -> None:
+    """A random 1-layer CLIP text model with a character-level tokenizer, saved like a Hugging Face folder."""
+    transformers = pytest.importorskip("transformers")
+    vocab: dict[str, int] = {}
+    for c in [chr(c) for c in range(97, 123)] + [" ", ".", ","]:
+        vocab[c], vocab[c + "</w>"] = len(vocab), len(vocab) + 1
+    vocab["<|startoftext|>"], vocab["<|endoftext|>"] = len(vocab), len(vocab) + 1
+    folder.mkdir()
+    (folder / "vocab.json").write_text(json.dumps(vocab))
+    (folder / "merges.txt").write_text("#version: 0.2\n")
+    tok = transformers.CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"))
+    cfg = transformers.CLIPTextConfig(
+        vocab_size=len(vocab),
+        hidden_size=512,
+        intermediate_size=64,
+        num_hidden_layers=1,
+        num_attention_heads=8,
+        max_position_embeddings=77,
+        bos_token_id=vocab["<|startoftext|>"],
+        eos_token_id=vocab["<|endoftext|>"],
+        pad_token_id=vocab["<|endoftext|>"],
+    )
+    torch.manual_seed(0)
+    transformers.CLIPTextModel(cfg).save_pretrained(str(folder))
+    tok.save_pretrained(str(folder))
+
+
+def test_clip_text_encoder_from_a_local_folder(tmp_path: Path) -> None:
+    _tiny_clip_text_model(tmp_path / "clip")
+    bank = InstructionBank(LanguageConfig(kind="clip", path=str(tmp_path / "clip"), dim=512))
+    emb, mask = bank.batch(["open the drawer", "stack the cups"])
+    assert emb.shape == (2, 53, 512) and bool(mask.all())  # 53 padded tokens, as 3D Diffuser Actor
+    assert not torch.allclose(emb[0], emb[1])
+    missing = InstructionBank(LanguageConfig(kind="clip", path=str(tmp_path / "nope"), dim=512))
+    with pytest.raises(UnknownInstructionError, match="does not exist"):
+        missing.batch(["open the drawer"])

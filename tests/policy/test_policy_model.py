@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Literal
 import pytest
 import torch
 
@@ -13,8 +15,6 @@ from metadp_deploy.policy.diffusion import Diffusion
 from metadp_deploy.policy.encoder import FeaturePyramid, lift_points
 from metadp_deploy.policy.fps import farthest_point_sample
 from metadp_deploy.policy.model import MetaDPModel
-
-from .conftest import with_model
 
 
 @pytest.mark.parametrize(
@@ -151,14 +151,14 @@ def _param_names(cfg: ModelConfig) -> dict[str, int]:
 
 
 def test_ablation_no_meta_removes_exactly_the_meta_parameters(tiny_cfg: ModelConfig) -> None:
-    full, ablated = _param_names(tiny_cfg), _param_names(with_model(tiny_cfg, use_meta=False))
+    full, ablated = _param_names(tiny_cfg), _param_names(dataclasses.replace(tiny_cfg, use_meta=False))
     removed = set(full) - set(ablated)
     assert removed == {"control.meta_embedding.weight", "control.meta_film.weight", "control.meta_film.bias"}
     assert set(ablated) <= set(full) and all(full[k] == ablated[k] for k in ablated)
 
 
 def test_ablation_no_ee_token_removes_exactly_the_ee_parameters(tiny_cfg: ModelConfig) -> None:
-    full, ablated = _param_names(tiny_cfg), _param_names(with_model(tiny_cfg, use_ee_token=False))
+    full, ablated = _param_names(tiny_cfg), _param_names(dataclasses.replace(tiny_cfg, use_ee_token=False))
     removed = set(full) - set(ablated)
     assert removed and all(
         k == "ee_query" or k.split(".")[0] in ("ee_attn", "ee_ffn", "fuse") for k in removed
@@ -182,7 +182,8 @@ def test_cached_uncached_and_naive_sampling_agree(
     steps = 8 if sampler == "ddpm" else 4
     results = {}
     with torch.no_grad():
-        for mode in ("cached", "uncached", "naive"):
+        modes: tuple[Literal["cached", "uncached", "naive"], ...] = ("cached", "uncached", "naive")
+        for mode in modes:
             ctx = None if mode == "naive" else model.encode(*batch.encode_args())
             gen = torch.Generator().manual_seed(7)
             r = diffusion.sample(
@@ -202,7 +203,7 @@ def test_cached_uncached_and_naive_sampling_agree(
 
 def test_invalid_tokens_do_not_influence_the_output(tiny_cfg: ModelConfig, batch: PreparedBatch) -> None:
     """A scene token without any valid point is masked: changing its image content changes nothing."""
-    cfg = with_model(tiny_cfg, vl_layers=0)  # language attention updates every token, masked or not
+    cfg = dataclasses.replace(tiny_cfg, vl_layers=0)  # language attention updates every token, masked or not
     torch.manual_seed(0)
     model = MetaDPModel(cfg).eval()
     pcd = batch.pcd.clone()

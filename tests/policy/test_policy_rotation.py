@@ -19,7 +19,8 @@ from metadp_deploy.policy.rotation import (
 
 def _random_quats(n: int, seed: int = 0) -> torch.Tensor:
     q = torch.randn(n, 4, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-    return q / q.norm(dim=-1, keepdim=True)
+    out: torch.Tensor = q / q.norm(dim=-1, keepdim=True)
+    return out
 
 
 def test_6d_round_trip_is_exact_for_rotations() -> None:

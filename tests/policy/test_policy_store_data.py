@@ -29,11 +29,21 @@ def _episode(name: str, seed: int) -> object:
     depth = np.round((0.8 + 0.2 * rng.random((len(keyframes), h, w))) * 1000).astype(np.uint16)
     depth[:, :4, :4] = 0  # invalid pixels → NaN in the point map
     return Episode(
-        name=name, task="peg-insertion", variation=0, instructions=("insert the peg",), robot="ur3",
-        timestamps=np.arange(n) * 0.1, ee_pose=np.concatenate([pos, quat], 1), gripper_open=opens,
-        gripper_width=np.where(opens > 0, 0.08, 0.02).astype(np.float32), joint_positions=rng.normal(size=(n, 6)),
-        joint_velocities=rng.normal(size=(n, 6)), keyframes=keyframes, image_frames=keyframes,
-        cameras=(CameraStream("front", K, T, rgb, depth, 0.001),), labels=("pre-grasp", "grasp", "raise"),
+        name=name,
+        task="peg-insertion",
+        variation=0,
+        instructions=("insert the peg",),
+        robot="ur3",
+        timestamps=np.arange(n, dtype=np.float64) * 0.1,
+        ee_pose=np.concatenate([pos, quat], 1),
+        gripper_open=opens,
+        gripper_width=np.where(opens > 0, 0.08, 0.02).astype(np.float32),
+        joint_positions=rng.normal(size=(n, 6)),
+        joint_velocities=rng.normal(size=(n, 6)),
+        keyframes=keyframes,
+        image_frames=keyframes,
+        cameras=(CameraStream("front", K, T, rgb, depth, 0.001),),
+        labels=("pre-grasp", "grasp", "raise"),
     )
 
 
@@ -45,11 +55,28 @@ def test_train_on_an_episode_store(tmp_path: Path, capsys: pytest.CaptureFixture
     for i in range(2):
         store.write(_episode(f"ep{i}", i))  # type: ignore[arg-type]
     toml = tmp_path / "run.toml"
-    toml.write_text('preset = "tiny"\n[model]\nimage_size = [128, 128]\nfps_factor = 16\n'
-                    "[train]\nbatch_size = 2\nval_fraction = 0.5\nval_steps = 2\nval_batches = 1\n")
+    toml.write_text(
+        'preset = "tiny"\n[model]\nimage_size = [128, 128]\nfps_factor = 16\n'
+        "[train]\nbatch_size = 2\nval_fraction = 0.5\nval_steps = 2\nval_batches = 1\n"
+    )
     out = tmp_path / "run"
-    assert cli.main(["train", "--data", str(tmp_path / "demos"), "--out", str(out), "--config", str(toml),
-                     "--steps", "2", "--no-progress"]) == 0
+    assert (
+        cli.main(
+            [
+                "train",
+                "--data",
+                str(tmp_path / "demos"),
+                "--out",
+                str(out),
+                "--config",
+                str(toml),
+                "--steps",
+                "2",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["step"] == 2 and result["val"]["count"] == 2  # one batch of the held-out episode
     cfg = json.loads((out / "checkpoints" / "step-0000002" / "config.json").read_text())["model"]

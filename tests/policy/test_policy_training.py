@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -19,13 +20,13 @@ from metadp_deploy.policy.config import RunConfig, StageConfig
 from metadp_deploy.policy.synthetic import SyntheticKeyposeDataset, collate
 from metadp_deploy.policy.training import Trainer, evaluate
 
-from .conftest import make_batch
-
 
 def _run(run: RunConfig, **train: object) -> RunConfig:
-    base = dict(val_every=10_000, ckpt_every=10_000, log_every=1, val_fraction=0.0, batch_size=4)
+    base: dict[str, Any] = dict(
+        val_every=10_000, ckpt_every=10_000, log_every=1, val_fraction=0.0, batch_size=4
+    )
     base.update(train)
-    return dataclasses.replace(run, train=dataclasses.replace(run.train, **base))  # type: ignore[arg-type]
+    return dataclasses.replace(run, train=dataclasses.replace(run.train, **base))
 
 
 def test_meta_label_changes_output_after_one_step(

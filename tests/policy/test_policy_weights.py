@@ -54,7 +54,7 @@ def test_clip_torchscript_archive(tmp_path: Path) -> None:
             return self.visual.features(x, "res2")["res2"]
 
     model = Clip().eval()
-    traced = torch.jit.trace(model, torch.rand(1, 3, 32, 32), check_trace=False)
+    traced = torch.jit.trace(model, torch.rand(1, 3, 32, 32), check_trace=False)  # type: ignore[no-untyped-call]
     path = tmp_path / "RN50.pt"
     traced.save(str(path))
     net = build_backbone(BackboneConfig(kind="clip_rn50", weights=str(path)))
@@ -79,7 +79,7 @@ def test_missing_and_wrong_weight_files(tmp_path: Path) -> None:
     bad = dict(r18)
     bad["conv1.weight"] = torch.zeros(64, 3, 3, 3)
     torch.save(bad, path)
-    with pytest.raises(ValueError, match="conv1.weight.*shape"):
+    with pytest.raises(ValueError, match=r"conv1\.weight.*shape"):
         build_backbone(BackboneConfig(kind="resnet18", weights=str(path)))
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -11,26 +12,17 @@ from metadp_deploy.commands import node as node_cmd
 
 
 @pytest.mark.sim
-def test_run_json_summary(capsys: pytest.CaptureFixture[str]) -> None:
-    code = cli.main(
-        [
-            "-q",
-            "run",
-            "--robot",
-            "sim-ur3",
-            "--backend",
-            "direct",
-            "--policy",
-            "expert",
-            "--episodes",
-            "2",
-            "--json",
-        ]
-    )
+def test_run_json_summary_and_recording(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    pytest.importorskip("rerun")
+    rrd = tmp_path / "run.rrd"
+    argv = ["-q", "run", "--robot", "sim-ur3", "--backend", "direct", "--policy", "expert"]
+    code = cli.main([*argv, "--episodes", "2", "--record", str(rrd), "--json"])
     assert code == 0
+    assert rrd.stat().st_size > 50_000  # images, point clouds, targets, plans, TCP track
+    assert not list(tmp_path.glob(".run.rrd*")), "temporary recording file left behind"
     out = capsys.readouterr().out.strip().splitlines()
     summary = json.loads(out[-1])
-    assert summary["success_rate"] == 1.0
+    assert summary["success_rate"] == 1.0, summary
     assert [e["seed"] for e in summary["episodes"]] == [0, 1]
     for e in summary["episodes"]:
         assert e["success"] is True
@@ -44,9 +36,9 @@ def test_run_rejects_bad_arguments() -> None:
     assert cli.main(["-q", "run", "--max-keyposes", "30"]) == 1
 
 
-def test_node_session_config_from_arguments(tmp_path: pytest.TempPathFactory) -> None:
+def test_node_session_config_from_arguments(tmp_path: Path) -> None:
     parser = cli.build_parser()
-    pw = tmp_path / "pw"  # type: ignore[operator]
+    pw = tmp_path / "pw"
     pw.write_text("s3cret\n")
     args = parser.parse_args(
         [

@@ -49,7 +49,7 @@ class PoseGenConfig:
     """Pose generator settings.
 
     Attributes:
-        n_poses: poses to produce.
+        n_poses: poses to produce (at least 6: the ± extremes about each axis are always included).
         spread_deg: S, the half range of the rotation about each axis of the moving frame, degrees.
         translation_m: half range of the pivot shift along each axis of the moving frame, metres.
         max_tilt_deg: largest predicted board tilt (keep below the PnP gate).

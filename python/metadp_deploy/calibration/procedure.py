@@ -287,14 +287,24 @@ def build_calibration(
     robot: str,
     date: str | None = None,
     rig: dict[str, Any] | None = None,
+    T_flange_tcp: Mat4 | None = None,
 ) -> CameraCalibration:
-    """The calibration record of a solve, with the residual and method reports."""
+    """The calibration record of a solve, with the residual and method reports.
+
+    ``T_flange_tcp`` is the robot's TCP offset (flange → TCP): an eye-in-hand camera, solved in the TCP
+    frame, is stored in the flange frame (identity: TCP = flange).
+    """
     when = date or utc_now_iso()
+    T_ft = np.eye(4) if T_flange_tcp is None else np.asarray(T_flange_tcp, dtype=np.float64)
+
+    def stored(T: Mat4) -> Mat4:
+        return T if solution.mode == "eye-to-hand" else T_ft @ T
+
     methods: dict[str, Any] = {}
     for name, res in solution.per_method.items():
         dt, dr = transform_error(res.T_camera, solution.T_camera)
         methods[name] = {
-            "T_camera": res.T_camera.tolist(),
+            "T_camera": stored(res.T_camera).tolist(),
             "rms_px": round(res.rms_px, 5),
             "delta_mm": round(dt * 1e3, 4),
             "delta_deg": round(math.degrees(dr), 5),
@@ -317,7 +327,7 @@ def build_calibration(
         camera=camera,
         robot=robot,
         mode=solution.mode,
-        T_camera=solution.T_camera,
+        T_camera=stored(solution.T_camera),
         T_target=solution.T_target,
         intrinsics=intr,
         method=solution.method,
@@ -329,6 +339,7 @@ def build_calibration(
         views=views,
         software=software,
         rig=dict(rig or {}),
+        T_flange_tcp=T_ft,
     )
 
 
@@ -377,7 +388,7 @@ def evaluate_views(
     from metadp_deploy.calibration.detection import reprojection_residuals
 
     for v in views:
-        T_pred = predicted_board_in_camera(v.T_base_hand, cal.T_camera, cal.T_target, cal.mode)
+        T_pred = predicted_board_in_camera(v.T_base_hand, cal.T_hand_camera, cal.T_target, cal.mode)
         res = reprojection_residuals(T_pred, v.detection.object_points, v.detection.image_points, K, dist)
         rms.append(float(np.sqrt(np.mean(np.sum(res * res, axis=1)))))
         t_err, r_err = transform_error(T_pred, v.T_cam_board)
@@ -408,7 +419,7 @@ def check_calibration(
 
     if cal.camera != camera.name:
         raise CalibrationFileError(f"calibration is for camera {cal.camera!r}, not {camera.name!r}")
-    mount = cal.T_target if cal.mode == "eye-to-hand" else cal.T_camera
+    mount = cal.T_target if cal.mode == "eye-to-hand" else cal.T_hand_camera
     config = CalibrateConfig(
         mode=cal.mode,
         poses=PoseGenConfig(n_poses=n_poses, seed=seed, spread_deg=20.0),

@@ -10,10 +10,11 @@ One file per camera and rig (``calibration/RIG.yaml``). The runtime's camera nod
     robot: sim-ur3
     mode: eye-to-hand                   # or eye-in-hand
     date: '2026-12-13T11:30:00Z'
-    hand_frame: tcp                     # the robot frame the hand poses refer to (= flange for a zero TCP)
+    hand_frame: tcp                     # the robot frame the hand poses refer to (the reported TCP)
     T_base_cam: [[...], [...], [...], [0, 0, 0, 1]]    # eye-to-hand: camera (OpenCV frame) in the robot base
-    T_flange_cam: ...                   # eye-in-hand instead: camera in the hand frame
-    T_hand_board / T_base_board: ...    # the board pose solved alongside (used by `calibrate check`)
+    T_flange_cam: ...                   # eye-in-hand instead: camera in the flange frame
+    T_hand_board / T_base_board: ...    # the board pose solved alongside (in the TCP / base frame)
+    T_flange_tcp: ...                   # the TCP offset the robot used (flange -> TCP)
     intrinsics: {width, height, K (3x3), dist (list), source}
     method: SHAH+refine
     methods: {NAME: {T_camera, rms_px, delta_mm, delta_deg}}
@@ -96,7 +97,8 @@ class CameraCalibration:
         camera: camera name.
         robot: robot the calibration was made with.
         mode: ``"eye-to-hand"`` (``T_camera`` = ``T_base_cam``) or ``"eye-in-hand"`` (``T_flange_cam``).
-        T_camera: ``(4, 4)`` camera pose, metres.
+        T_camera: ``(4, 4)`` camera pose, metres: in the robot base frame (eye-to-hand) or in the flange
+            frame (eye-in-hand).
         T_target: ``(4, 4)`` board pose solved alongside (``T_hand_board`` or ``T_base_board``).
         intrinsics: the camera intrinsics used.
         method: the hand-eye method whose answer was kept.
@@ -106,6 +108,8 @@ class CameraCalibration:
         residuals, methods, views, software: reports (plain data).
         hand_frame: the robot frame of the hand poses.
         rig: free-form description of the rig (e.g. ``{"twin_seed": 0}`` for a twin rig, serial numbers).
+        T_flange_tcp: ``(4, 4)`` the robot's TCP offset at calibration time (flange → TCP); the robot reports
+            TCP poses, so an eye-in-hand camera is ``T_base_tcp @ inv(T_flange_tcp) @ T_flange_cam``.
     """
 
     camera: str
@@ -124,6 +128,7 @@ class CameraCalibration:
     software: dict[str, Any] = dataclasses.field(default_factory=dict)
     hand_frame: str = "tcp"
     rig: dict[str, Any] = dataclasses.field(default_factory=dict)
+    T_flange_tcp: Mat4 = dataclasses.field(default_factory=lambda: np.eye(4))
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -132,6 +137,7 @@ class CameraCalibration:
             raise CalibrationFileError("camera: must be a non-empty name")
         object.__setattr__(self, "T_camera", _check_T(self.T_camera, self.camera_key))
         object.__setattr__(self, "T_target", _check_T(self.T_target, self.target_key))
+        object.__setattr__(self, "T_flange_tcp", _check_T(self.T_flange_tcp, "T_flange_tcp"))
 
     @property
     def camera_key(self) -> str:
@@ -143,8 +149,16 @@ class CameraCalibration:
         """The YAML key of the board pose for this mode."""
         return "T_hand_board" if self.mode == "eye-to-hand" else "T_base_board"
 
+    @property
+    def T_hand_camera(self) -> Mat4:
+        """The camera pose in the frame the solver used: ``T_base_cam``, or ``T_tcp_cam`` (eye-in-hand)."""
+        if self.mode == "eye-to-hand":
+            return self.T_camera.copy()
+        return invert(self.T_flange_tcp) @ self.T_camera
+
     def T_base_cam(self, T_base_hand: Mat4 | None = None) -> Mat4:
-        """Camera pose in the robot base frame; eye-in-hand needs the current hand pose ``T_base_hand``.
+        """Camera pose in the robot base frame; eye-in-hand needs the current TCP pose ``T_base_hand``
+        (as the robot reports it, with the TCP offset of the calibration).
 
         Raises:
             ValueError: eye-in-hand without ``T_base_hand``.
@@ -153,7 +167,7 @@ class CameraCalibration:
             return self.T_camera.copy()
         if T_base_hand is None:
             raise ValueError("T_base_hand: an eye-in-hand camera's pose needs the current hand pose")
-        return check_transform(T_base_hand, "T_base_hand") @ self.T_camera
+        return check_transform(T_base_hand, "T_base_hand") @ self.T_hand_camera
 
     def T_cam_base(self, T_base_hand: Mat4 | None = None) -> Mat4:
         """Inverse of :meth:`T_base_cam`."""
@@ -208,6 +222,7 @@ def calibration_to_dict(cal: CameraCalibration) -> dict[str, Any]:
         "hand_frame": cal.hand_frame,
         cal.camera_key: _mat(cal.T_camera),
         cal.target_key: _mat(cal.T_target),
+        "T_flange_tcp": _mat(cal.T_flange_tcp),
         "intrinsics": {
             "width": int(cal.intrinsics.width),
             "height": int(cal.intrinsics.height),
@@ -300,6 +315,7 @@ def calibration_from_dict(
             software=dict(data.get("software") or {}),
             hand_frame=str(data.get("hand_frame", "tcp")),
             rig=dict(data.get("rig") or {}),
+            T_flange_tcp=np.asarray(data.get("T_flange_tcp", np.eye(4)), dtype=np.float64),
         )
     except (CalibrationFileError, ConfigError) as exc:
         raise fail(str(exc)) from exc

@@ -276,6 +276,8 @@ class TwinCalibrationScene:
             ``mount_error``).
         collision_check: the scene's collision check.
         q_start: joints at the start pose.
+        checker: the PyBullet collision checker (closed with the scene).
+        T_flange_tcp: the twin arm's TCP offset.
     """
 
     world: Any
@@ -290,6 +292,7 @@ class TwinCalibrationScene:
     collision_check: CollisionCheck
     q_start: NDArray[np.float64]
     checker: PyBulletCollisionChecker | None = None
+    T_flange_tcp: Mat4 = dataclasses.field(default_factory=lambda: np.eye(4))
 
     def close(self) -> None:
         """Disconnect the robot and close the world (and the collision checker's client)."""
@@ -543,6 +546,7 @@ def build_twin_scene(
             collision_check=check,
             q_start=np.asarray(q0, dtype=np.float64),
             checker=checker,
+            T_flange_tcp=T_flange_tcp,
         )
     except BaseException:
         world.close()

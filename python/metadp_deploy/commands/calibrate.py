@@ -91,6 +91,7 @@ class _Rig:
     collision: Any
     truth: Any = None
     closer: Any = None
+    T_flange_tcp: Any = None
     rig_info: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
@@ -125,6 +126,7 @@ def _open_rig(
             collision=scene.collision_check,
             truth=scene,
             closer=scene.close,
+            T_flange_tcp=scene.T_flange_tcp,
             rig_info={"twin_seed": seed},
         )
     from metadp_deploy.calibration.board import BoardSpec
@@ -150,7 +152,17 @@ def _open_rig(
         camera.close()
         robot.disconnect()
 
-    return _Rig(robot, camera, kin, board, mount, check, closer=close, rig_info={"host": args.host})
+    return _Rig(
+        robot,
+        camera,
+        kin,
+        board,
+        mount,
+        check,
+        closer=close,
+        T_flange_tcp=kin.T_flange_tcp,
+        rig_info={"host": args.host},
+    )
 
 
 def _refuse_overwrite(out: Path, camera: str, force: bool) -> None:
@@ -243,7 +255,14 @@ def _run(args: argparse.Namespace) -> int:
             logger.warning("view %d dropped: %s", i + 1, reason)
         solution = solve_views(captured, intr, config)
         cal = build_calibration(
-            solution, captured, intr, rig.spec, camera=rig.camera.name, robot=args.robot, rig=rig.rig_info
+            solution,
+            captured,
+            intr,
+            rig.spec,
+            camera=rig.camera.name,
+            robot=args.robot,
+            rig=rig.rig_info,
+            T_flange_tcp=rig.T_flange_tcp,
         )
         save_calibration(args.out, cal)
         summary: dict[str, Any] = {
@@ -259,7 +278,7 @@ def _run(args: argparse.Namespace) -> int:
             cal.camera_key: np.round(cal.T_camera, 5).tolist(),
         }
         if rig.truth is not None:
-            dt, dr = transform_error(cal.T_camera, rig.truth.T_camera_true)
+            dt, dr = transform_error(cal.T_hand_camera, rig.truth.T_camera_true)
             summary["twin_truth_error_mm"] = round(dt * 1e3, 4)
             summary["twin_truth_error_deg"] = round(math.degrees(dr), 5)
         if args.json:

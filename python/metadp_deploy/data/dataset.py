@@ -369,21 +369,23 @@ class KeyposeDataset(Dataset[dict[str, Any]]):
         if new == size:
             return rgb, pcd
         idx = _nearest_index(size, new)  # source pixel of each of the `new` output pixels
-        if new > size:
+        ncam = rgb.shape[0]
+        rgb_f = rgb.numpy().reshape(ncam, 3, size * size)
+        pcd_f = pcd.numpy().reshape(ncam, 3, size * size)
+        if new > size:  # zoom in: crop a size x size window of the resized image (one gather)
             r0 = int(torch.randint(new - size + 1, ()).item())
             c0 = int(torch.randint(new - size + 1, ()).item())
-            rows, cols = idx[r0 : r0 + size], idx[c0 : c0 + size]
-            rgb_n, pcd_n = rgb.numpy(), pcd.numpy()
-            return (
-                torch.from_numpy(np.ascontiguousarray(rgb_n[:, :, rows][:, :, :, cols])),
-                torch.from_numpy(np.ascontiguousarray(pcd_n[:, :, rows][:, :, :, cols])),
-            )
+            flat = (idx[r0 : r0 + size, None] * size + idx[None, c0 : c0 + size]).reshape(-1)
+            rgb_o = np.take(rgb_f, flat, axis=2).reshape(rgb.shape)
+            pcd_o = np.take(pcd_f, flat, axis=2).reshape(pcd.shape)
+            return torch.from_numpy(rgb_o), torch.from_numpy(pcd_o)
         r0 = int(torch.randint(size - new + 1, ()).item())
         c0 = int(torch.randint(size - new + 1, ()).item())
+        flat = (idx[:, None] * size + idx[None, :]).reshape(-1)
         rgb_o = np.zeros(rgb.shape, np.float32)
         pcd_o = np.full(pcd.shape, np.nan, np.float32)
-        rgb_o[:, :, r0 : r0 + new, c0 : c0 + new] = rgb.numpy()[:, :, idx][:, :, :, idx]
-        pcd_o[:, :, r0 : r0 + new, c0 : c0 + new] = pcd.numpy()[:, :, idx][:, :, :, idx]
+        rgb_o[:, :, r0 : r0 + new, c0 : c0 + new] = np.take(rgb_f, flat, axis=2).reshape(ncam, 3, new, new)
+        pcd_o[:, :, r0 : r0 + new, c0 : c0 + new] = np.take(pcd_f, flat, axis=2).reshape(ncam, 3, new, new)
         return torch.from_numpy(rgb_o), torch.from_numpy(pcd_o)
 
 
@@ -403,11 +405,23 @@ def collate(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         if s["camera_names"] != names:
             raise ValueError(f"collate: camera_names differ between samples: {names} vs {s['camera_names']}")
     out: dict[str, Any] = {"camera_names": tuple(names)}
+    in_worker = torch.utils.data.get_worker_info() is not None
     for key in ("rgb", "pcd", "ee_pose", "ee_open", "target_pose", "target_open"):
-        out[key] = torch.stack([s[key] for s in samples])
+        out[key] = _stack([s[key] for s in samples], shared=in_worker)
     for key in ("meta_label", "instruction", "task"):
         out[key] = [s[key] for s in samples]
     return out
+
+
+def _stack(tensors: list[torch.Tensor], *, shared: bool) -> torch.Tensor:
+    """``torch.stack``; in a DataLoader worker straight into shared memory (saves the copy the worker would
+    otherwise make to send the batch to the main process, as torch's default collate does)."""
+    if not shared:
+        return torch.stack(tensors)
+    first = tensors[0]
+    storage = first.untyped_storage()._new_shared(len(tensors) * first.numel() * first.element_size())
+    buf = first.new(storage).resize_(len(tensors), *first.shape)
+    return torch.stack(tensors, out=buf)
 
 
 class EpisodeChunkSampler(Sampler[list[int]]):

@@ -127,14 +127,15 @@ class EpisodeReader:
         cameras: :class:`CameraInfo` per camera, in stored order.
     """
 
-    def __init__(self, store: str, name: str, group: Any, local: Path | None = None) -> None:
+    def __init__(self, store: str, name: str, *, local: Path | None = None) -> None:
         where = f"{store}: episode {name!r}"
         self._store_url = store
+        self._name = name
         self._where = where
-        self._group = group
+        self._group: Any = None
         self._local = local
         self._fast: dict[str, _ChunkFile | None] = {}
-        attrs = dict(group.attrs)
+        attrs = dict(self._node("").attrs)
         version = attrs.get("schema_version")
         if version != SCHEMA_VERSION:
             raise StoreError(f"{where}: field 'schema_version': expected {SCHEMA_VERSION}, got {version!r}")
@@ -191,9 +192,29 @@ class EpisodeReader:
                 return c
         raise KeyError(f"{self._where}: no camera {name!r}; available: {list(self.camera_names)}")
 
+    def _zarr_group(self) -> Any:
+        if self._group is None:
+            try:
+                self._group = _zarr().open_group(self._store_url, mode="r", path=self._name, zarr_format=3)
+            except Exception as exc:
+                raise StoreError(f"{self._where}: unreadable ({type(exc).__name__}: {exc})") from exc
+        return self._group
+
     def _node(self, path: str) -> Any:
+        """Array or group metadata at ``path`` (read straight from ``zarr.json`` for local folders)."""
+        if self._local is not None:
+            f = self._local / path / "zarr.json" if path else self._local / "zarr.json"
+            try:
+                return _LocalNode(json.loads(f.read_text(encoding="utf-8")))
+            except FileNotFoundError:
+                raise StoreError(f"{self._where}: field {path!r}: missing") from None
+            except (OSError, ValueError, TypeError, KeyError) as exc:
+                raise StoreError(f"{self._where}: field {path!r}: unreadable metadata ({exc})") from exc
+        group = self._zarr_group()
+        if not path:
+            return group
         try:
-            return self._group[path]
+            return group[path]
         except KeyError:
             raise StoreError(f"{self._where}: field {path!r}: missing") from None
         except Exception as exc:  # zarr raises a variety of errors on corrupt metadata
@@ -202,7 +223,10 @@ class EpisodeReader:
             ) from exc
 
     def _read(self, path: str, sel: Any = ...) -> Any:
-        arr = self._node(path)
+        try:
+            arr = self._zarr_group()[path]
+        except KeyError:
+            raise StoreError(f"{self._where}: field {path!r}: missing") from None
         try:
             return np.asarray(arr[sel])
         except Exception as exc:
@@ -226,7 +250,18 @@ class EpisodeReader:
         return arr
 
     def _load(self, path: str, dtype: str, ndim: int) -> Any:
-        self._check(path, (dtype,), (None,) * ndim)
+        arr = self._check(path, (dtype,), (None,) * ndim)
+        if self._local is not None:  # small single-chunk arrays: straight from the chunk file
+            direct = _ChunkFile.probe(self._local / path)
+            if direct is not None and direct.single_chunk and direct.shape == tuple(arr.shape):
+                try:
+                    out = direct.whole()
+                except (OSError, ValueError, RuntimeError) as exc:
+                    raise StoreError(
+                        f"{self._where}: field {path!r}: unreadable ({type(exc).__name__}: {exc})"
+                    ) from exc
+                if out is not None:
+                    return out
         return self._read(path)
 
     def _camera(self, cam: str, nimg: int) -> tuple[CameraInfo, CameraStream]:
@@ -274,11 +309,12 @@ class EpisodeReader:
         """Image ``j`` of a one-frame-per-chunk array: decoded straight from its chunk file when the store is
         a local folder in exactly our layout (about 10x faster than going through zarr), else through zarr."""
         if path not in self._fast:
-            self._fast[path] = _ChunkFile.probe(self._local / path) if self._local is not None else None
+            probe = _ChunkFile.probe(self._local / path) if self._local is not None else None
+            self._fast[path] = probe if probe is not None and probe.per_frame else None
         fast = self._fast[path]
         if fast is not None:
             try:
-                out = fast.read(j)
+                out = fast.frame(j)
             except (OSError, ValueError, RuntimeError) as exc:
                 raise StoreError(
                     f"{self._where}: field {path!r}: unreadable ({type(exc).__name__}: {exc})"
@@ -309,31 +345,43 @@ class EpisodeReader:
             raise StoreError(f"{self._store_url}: {exc}") from exc
 
 
-class _ChunkFile:
-    """Direct reader of the chunks of an array written by :func:`_write_group` (one frame per chunk, ``bytes``
-    codec, optional Blosc, ``/`` chunk keys), so the hot path skips zarr's async machinery."""
+class _LocalNode:
+    """The parts of a zarr node's metadata the reader checks, parsed from its ``zarr.json``."""
 
-    def __init__(self, folder: Path, dtype: np.dtype[Any], frame_shape: tuple[int, ...], blosc: bool) -> None:
+    def __init__(self, meta: dict[str, Any]) -> None:
+        self.attrs: dict[str, Any] = dict(meta.get("attributes") or {})
+        if meta.get("node_type") == "array":
+            self.shape = tuple(int(x) for x in meta["shape"])
+            self.dtype = np.dtype(meta["data_type"])
+
+
+class _ChunkFile:
+    """Direct reader of the chunk files of an array written by :func:`_write_group` (``bytes`` codec, optional
+    Blosc, ``/`` chunk keys, regular grid), so the hot paths skip zarr's async machinery."""
+
+    def __init__(
+        self, folder: Path, dtype: np.dtype[Any], shape: tuple[int, ...], chunks: tuple[int, ...], blosc: bool
+    ):
         self.folder = folder
         self.dtype = dtype
-        self.frame_shape = frame_shape
+        self.shape = shape
+        self.chunks = chunks
         self.blosc = blosc
-        self.nbytes = int(np.prod(frame_shape)) * dtype.itemsize
-        self.suffix = "/".join("0" for _ in frame_shape)
+        self.nbytes = int(np.prod(chunks)) * dtype.itemsize
 
     @classmethod
     def probe(cls, folder: Path) -> _ChunkFile | None:
-        """A reader when ``folder/zarr.json`` describes exactly our layout, else None (use zarr)."""
+        """A reader when ``folder/zarr.json`` uses exactly our codecs and chunk keys, else None (use zarr)."""
         try:
             meta = json.loads((folder / "zarr.json").read_text(encoding="utf-8"))
-            shape = tuple(meta["shape"])
-            chunks = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
+            shape = tuple(int(x) for x in meta["shape"])
+            chunks = tuple(int(x) for x in meta["chunk_grid"]["configuration"]["chunk_shape"])
             key = meta["chunk_key_encoding"]
             codecs = meta["codecs"]
             dtype = np.dtype(meta["data_type"])
         except (OSError, ValueError, KeyError, TypeError):
             return None
-        if meta.get("chunk_grid", {}).get("name") != "regular" or chunks != (1, *shape[1:]):
+        if meta.get("chunk_grid", {}).get("name") != "regular" or len(chunks) != len(shape) or not shape:
             return None
         if key.get("name") != "default" or key.get("configuration", {}).get("separator", "/") != "/":
             return None
@@ -345,11 +393,20 @@ class _ChunkFile:
         names = [c.get("name") for c in codecs[1:]]
         if names not in ([], ["blosc"]):
             return None
-        return cls(folder, dtype.newbyteorder("<"), tuple(shape[1:]), names == ["blosc"])
+        return cls(folder, dtype.newbyteorder("<"), shape, chunks, names == ["blosc"])
 
-    def read(self, j: int) -> Any:
-        """Frame ``j``, or None when its chunk file is absent (zarr then supplies the fill value)."""
-        f = self.folder / "c" / str(j) / self.suffix
+    @property
+    def per_frame(self) -> bool:
+        """One chunk per index of the first axis, whole along the others."""
+        return self.chunks == (1, *self.shape[1:])
+
+    @property
+    def single_chunk(self) -> bool:
+        """The whole (non-empty) array is one chunk."""
+        return self.chunks == self.shape and 0 not in self.shape
+
+    def _chunk(self, first: int) -> Any:
+        f = self.folder.joinpath("c", str(first), *("0" for _ in self.shape[1:]))
         try:
             raw = f.read_bytes()
         except FileNotFoundError:
@@ -359,8 +416,17 @@ class _ChunkFile:
 
             raw = blosc.decompress(raw)
         if len(raw) != self.nbytes:
-            raise ValueError(f"chunk {j}: {len(raw)} bytes, expected {self.nbytes}")
-        return np.frombuffer(raw, dtype=self.dtype).reshape(self.frame_shape).copy()
+            raise ValueError(f"chunk {first}: {len(raw)} bytes, expected {self.nbytes}")
+        return np.frombuffer(raw, dtype=self.dtype).reshape(self.chunks).copy()
+
+    def frame(self, j: int) -> Any:
+        """Frame ``j`` of a per-frame array; None when its chunk is absent (zarr supplies the fill value)."""
+        out = self._chunk(j)
+        return None if out is None else out[0]
+
+    def whole(self) -> Any:
+        """The whole single-chunk array, or None when its chunk is absent."""
+        return self._chunk(0)
 
 
 class EpisodeStore:
@@ -468,13 +534,8 @@ class EpisodeStore:
         where = f"{self._url}: episode {name!r}"
         if not self.exists(name):
             raise StoreError(f"{where}: not found (stored: {len(self.names())} episodes)")
-        zarr = _zarr()
-        try:
-            group = zarr.open_group(self._url, mode="r", path=name, zarr_format=3)
-        except Exception as exc:
-            raise StoreError(f"{where}: unreadable ({type(exc).__name__}: {exc})") from exc
         local = self.root / name if self._local and self.root is not None else None
-        return EpisodeReader(self._url, name, group, local)
+        return EpisodeReader(self._url, name, local=local)
 
     def read(self, name: str) -> Episode:
         """Read and validate the whole of episode ``name``."""

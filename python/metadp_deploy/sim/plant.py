@@ -168,6 +168,13 @@ class Gripper:
             raise PlantCommandError(f"gripper speed: expected {lo_s}..{hi_s} m/s, got {speed!r}")
         if force is not None and not (math.isfinite(force) and lo_f <= force <= hi_f):
             raise PlantCommandError(f"gripper force: expected {lo_f}..{hi_f} N, got {force!r}")
+        same = (
+            abs(width - self._target_width) < 1e-9
+            and (speed is None or speed == self._speed)
+            and (force is None or force == self._force)
+        )
+        if same:
+            return  # a repeated command (e.g. sent every control cycle) keeps the motion and its status
         self._closing = width < self.width - 1e-4 or (width < self._target_width)
         self._target_width = float(width)
         if speed is not None:

@@ -15,11 +15,10 @@ Layout (RLBench's dataset generator; PerAct uses the same with ``all_variations`
 
 Depth is decoded to float32 metres (``near + d · (far - near)``); it is never resized (that would corrupt the
 packing). RLBench's intrinsics have negative focal lengths; they are converted to the OpenCV form (positive
-``fx, fy``) by turning the camera frame 180° about its optical axis
-(``T_world_cam @ diag(-1, -1, 1, 1)``), which gives exactly the same world points. Keyposes come from
+``fx, fy``) by turning the camera frame 180° about its optical axis (``T_world_cam @ diag(-1, -1, 1, 1)``),
+which gives exactly the same world points. Keyposes come from
 :func:`~metadp_deploy.data.keyposes.discover_keyposes`; images are stored at the keyframes
-(``images="keyframes"``,
-default) or at every frame (``images="all"``).
+(``images="keyframes"``, default) or at every frame (``images="all"``).
 """
 
 from __future__ import annotations

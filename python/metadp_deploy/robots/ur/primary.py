@@ -321,7 +321,9 @@ class PrimaryClient:
         thread_priority: SCHED_FIFO priority of the reader thread (None: normal scheduling).
     """
 
-    def __init__(self, host: str, port: int, *, timeout: float = 2.0, thread_priority: int | None = None) -> None:
+    def __init__(
+        self, host: str, port: int, *, timeout: float = 2.0, thread_priority: int | None = None
+    ) -> None:
         self.host = host
         self.port = port
         self.timeout = timeout

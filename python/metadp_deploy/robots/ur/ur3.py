@@ -700,7 +700,9 @@ class UR3(Robot):
         period = 1.0 / self.config.gripper_poll_hz
         if self.config.realtime_priority is not None:
             try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, self.config.realtime_priority - 1)))
+                os.sched_setscheduler(
+                    0, os.SCHED_FIFO, os.sched_param(max(1, self.config.realtime_priority - 1))
+                )
             except (OSError, AttributeError) as exc:
                 logger.debug("%s: gripper thread SCHED_FIFO refused (%s)", self, exc)
         while self._running:
