@@ -78,7 +78,7 @@ def bench_store(root: Path, episodes: list[Any], compressed: bool) -> dict[str, 
 
     real = store_mod._compressor
     if not compressed:
-        store_mod._compressor = lambda: None  # type: ignore[assignment,return-value]
+        store_mod._compressor = lambda: None
     try:
         store = EpisodeStore(root, create=True)
         t0 = time.perf_counter()

@@ -42,10 +42,10 @@ from tqdm import tqdm
 
 from metadp_deploy.fileio import atomic_write_text
 from metadp_deploy.robots.base import RobotFaultError
-from metadp_deploy.robots.ur import UR3, UR3Config
+from metadp_deploy.robots.ur import UR3, ServoLog, UR3Config
 from metadp_deploy.robots.ur.dashboard import DashboardClient
 
-MODES = {
+MODES: dict[str, dict[str, Any]] = {
     "block": {"spin_s": 0.0, "realtime_priority": None},
     "fifo": {"spin_s": 0.0, "realtime_priority": 50},
     "spinfifo": {"spin_s": 0.0003, "realtime_priority": 50},
@@ -106,18 +106,20 @@ def _run_case(version: str, load: int, mode: str, seconds: float, callback: bool
             dashboard_port=ports["dashboard"],
             gripper=False,
             read_timeout_ms=100,
-            **MODES[mode],  # type: ignore[arg-type]
+            **MODES[mode],
         )
         dash = DashboardClient("127.0.0.1", ports["dashboard"])
         dash.connect()
         loadavg = os.getloadavg()[0]
         with UR3(cfg) as robot:
+            robot.servo_log = ServoLog(int((seconds + 5.0) / robot.period))  # the whole case, no wrap-around
             q0 = robot.read_state().q.copy()
             amp = np.array([0.3, 0.15, 0.15, 0.3, 0.3, 0.3])
             k = 0
 
             def target(k: int) -> np.ndarray:
-                return q0 + amp * np.sin(1.0 * k * robot.period)
+                out: np.ndarray = q0 + amp * np.sin(1.0 * k * robot.period)
+                return out
 
             if callback:
 

@@ -171,3 +171,15 @@ def test_every_kernel_level_gives_identical_results(rng: np.random.Generator) ->
         np.testing.assert_array_equal(organized, results[0][2])
     with pytest.raises(ValueError, match="kernel"):
         _pointproc.set_max_kernel("sse9")
+
+
+def test_thread_pool_works_in_a_forked_child(rng: np.random.Generator) -> None:
+    # A DataLoader worker is a fork of a process that already used the pool: it must not hang.
+    import multiprocessing as mp
+
+    pts = rng.random((5000, 3), dtype=np.float32)
+    want = pc.farthest_point_sampling_batched(pts[None].repeat(2, 0), 32)  # uses the parent's pool
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        got = pool.apply_async(pc.farthest_point_sampling_batched, (pts[None].repeat(2, 0), 32)).get(timeout=60)
+    np.testing.assert_array_equal(got, want)

@@ -31,7 +31,10 @@ def dataset() -> SyntheticKeyposeDataset:
     )
 
 
-def make_batch(
+MakeBatch = Callable[[ModelConfig, SyntheticKeyposeDataset, list[int]], tuple[dict[str, Any], PreparedBatch]]
+
+
+def _make_batch(
     cfg: ModelConfig, ds: SyntheticKeyposeDataset, idx: list[int]
 ) -> tuple[dict[str, Any], PreparedBatch]:
     raw = collate([ds[i] for i in idx])
@@ -39,13 +42,15 @@ def make_batch(
 
 
 @pytest.fixture
+def make_batch() -> MakeBatch:
+    """``make_batch(cfg, dataset, indices) -> (collated batch, PreparedBatch)``."""
+    return _make_batch
+
+
+@pytest.fixture
 def batch(tiny_cfg: ModelConfig, dataset: SyntheticKeyposeDataset) -> PreparedBatch:
     torch.manual_seed(0)
-    return make_batch(tiny_cfg, dataset, [0, 1, 4, 6])[1]
-
-
-def with_model(cfg: ModelConfig, **changes: Any) -> ModelConfig:
-    return dataclasses.replace(cfg, **changes)
+    return _make_batch(tiny_cfg, dataset, [0, 1, 4, 6])[1]
 
 
 @pytest.fixture(autouse=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from typing import Literal
+
 import pytest
 import torch
 
@@ -169,7 +170,7 @@ def test_ablation_no_ee_token_removes_exactly_the_ee_parameters(tiny_cfg: ModelC
 
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
 def test_cached_uncached_and_naive_sampling_agree(
-    tiny_cfg: ModelConfig, batch: PreparedBatch, sampler: str
+    tiny_cfg: ModelConfig, batch: PreparedBatch, sampler: Literal["ddpm", "ddim"]
 ) -> None:
     torch.manual_seed(0)
     model = MetaDPModel(tiny_cfg).eval()
@@ -192,10 +193,10 @@ def test_cached_uncached_and_naive_sampling_agree(
                 batch.meta,
                 generator=gen,
                 sampler=sampler,
-                steps=steps,  # type: ignore[arg-type]
+                steps=steps,
                 mode=mode,
                 encode_args=batch.encode_args(),
-            )  # type: ignore[arg-type]
+            )
             results[mode] = torch.cat([r.pos, r.rot6d, r.open_logit[:, None]], dim=1)
     torch.testing.assert_close(results["cached"], results["uncached"], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(results["naive"], results["uncached"], atol=1e-6, rtol=1e-6)

@@ -30,7 +30,7 @@ def _run(run: RunConfig, **train: object) -> RunConfig:
 
 
 def test_meta_label_changes_output_after_one_step(
-    tmp_path: Path, tiny_run: RunConfig, dataset: SyntheticKeyposeDataset
+    tmp_path: Path, tiny_run: RunConfig, dataset: SyntheticKeyposeDataset, make_batch: Any
 ) -> None:
     trainer = Trainer(_run(tiny_run, steps=1), dataset, tmp_path / "run", collate=collate, progress=False)
     raw, pb = make_batch(trainer.run.model, dataset, [0, 1, 2, 3])

@@ -25,13 +25,14 @@ def test_expert_episode_succeeds(task: str) -> None:
         instructions = env.reset(seed=11, variation=0)
         assert instructions and all(isinstance(s, str) and s for s in instructions)
         assert not env.success()  # nothing done yet
-        result = env.run_expert(images=True)
+        images = task != "stack-blocks"  # its 11 keyframes x 4 cameras add little over the other tasks
+        result = env.run_expert(images=images)
         assert result.error is None and result.success
         assert result.collisions == []  # collision-free: only the fingers touch objects
         assert env.success()
         assert result.labels == SCHEDULES[task]
         assert len(result.keyframes) == len(result.labels) + 1 and result.keyframes[0] == 0
-        assert result.image_frames == result.keyframes
+        assert result.image_frames == (result.keyframes if images else [])
         qd = np.stack(result.qd)
         # keyframes are at rest (zero joint velocity within the PerAct threshold) ...
         assert np.abs(qd[result.keyframes[1:]]).max() < 0.1
@@ -39,11 +40,14 @@ def test_expert_episode_succeeds(task: str) -> None:
         q = np.stack(result.q)
         step = np.abs(np.diff(q, axis=0)).max(axis=0)
         assert np.all(step <= env.robot.plant.velocity_limits * env.robot.period)
+        assert len(result.images) == (len(env.cameras) if images else 0)
         for cam, frames in result.images.items():
             assert len(frames) == len(result.keyframes), cam
-        episode = result.to_episode(f"{task}-test")
-        assert episode.num_keyframes == len(result.keyframes)
-        assert episode.labels == tuple(SCHEDULES[task])
+        if images:
+            episode = result.to_episode(f"{task}-test")
+            assert episode.num_keyframes == len(result.keyframes)
+            assert episode.labels == tuple(SCHEDULES[task])
+            assert episode.camera_names == tuple(c.name for c in env.cameras)
 
 
 def test_variations_instructions_differ() -> None:

@@ -156,8 +156,11 @@ def test_dashboard_commands_and_power_cycle(emu: UREmulator) -> None:
     assert d("get robot model") == "UR3"
     assert d("is in remote control") == "true"
     assert d("make coffee").startswith("could not understand")
+    deadline = time.monotonic() + 2
+    while emu.stats().cycles < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
     stats = json.loads(d("emulator stats"))
-    assert stats["cycles"] > 0 and stats["protective_stops"] == 0
+    assert stats["cycles"] >= 3 and stats["protective_stops"] == 0
     assert d("emulator reset stats") == "Stats reset"
     assert d("quit") == "Disconnected"
 

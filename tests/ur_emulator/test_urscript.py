@@ -202,7 +202,7 @@ def test_jump_setpoint_is_a_protective_stop_and_unlock_waits(ctl: Controller) ->
     assert ctl.unlock_protective_stop().startswith("Cannot unlock")
     time.sleep(0.25)
     assert ctl.unlock_protective_stop() == "Protective stop releasing"
-    assert ctl.safety_mode == SafetyMode.NORMAL
+    assert ctl.safety_mode == SafetyMode.NORMAL  # type: ignore[comparison-overlap]
 
 
 def test_target_outside_limits_is_a_protective_stop(ctl: Controller) -> None:

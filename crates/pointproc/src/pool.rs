@@ -5,7 +5,9 @@ use std::sync::{Arc, RwLock};
 
 use rayon::{ThreadPool, ThreadPoolBuilder};
 
-static POOL: RwLock<Option<Arc<ThreadPool>>> = RwLock::new(None);
+/// The pool and the id of the process that built it: a forked child (e.g. a DataLoader worker) inherits
+/// the parent's pool object but none of its threads, so it must build its own.
+static POOL: RwLock<Option<(u32, Arc<ThreadPool>)>> = RwLock::new(None);
 
 fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
@@ -26,15 +28,32 @@ fn build(n: usize) -> Arc<ThreadPool> {
     Arc::new(pool)
 }
 
-/// The pool, created on first use with one thread per available core.
+/// The pool, created on first use (and again after a `fork`) with one thread per available core, or
+/// with the size last set.
 pub fn pool() -> Arc<ThreadPool> {
-    if let Some(p) = POOL.read().ok().and_then(|g| g.clone()) {
-        return p;
-    }
+    let pid = std::process::id();
+    let inherited_size = {
+        let guard = POOL
+            .read()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        match guard.as_ref() {
+            Some((owner, p)) if *owner == pid => return p.clone(),
+            Some((_, p)) => p.current_num_threads(),
+            None => 0,
+        }
+    };
     let mut guard = POOL
         .write()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
-    guard.get_or_insert_with(|| build(0)).clone()
+    match guard.as_ref() {
+        Some((owner, p)) if *owner == pid => p.clone(),
+        _ => {
+            // A forked child keeps the parent's configured size but needs threads of its own.
+            let p = build(inherited_size);
+            *guard = Some((pid, p.clone()));
+            p
+        }
+    }
 }
 
 /// Replace the pool with one of `n` threads (`0`: one per available core).
@@ -42,7 +61,7 @@ pub fn set_num_threads(n: usize) {
     let mut guard = POOL
         .write()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
-    *guard = Some(build(n));
+    *guard = Some((std::process::id(), build(n)));
 }
 
 /// Current number of threads in the pool.

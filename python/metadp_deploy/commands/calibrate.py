@@ -42,7 +42,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", help="controller address of a real robot")
     parser.add_argument("--camera", help="camera name (twin: 'front' eye-to-hand, 'wrist' eye-in-hand)")
     parser.add_argument("--serial", help="RealSense serial number (real rigs; default: the first device)")
-    parser.add_argument("--mode", choices=["eye-to-hand", "eye-in-hand"], default="eye-to-hand")
+    parser.add_argument(
+        "--mode",
+        choices=["eye-to-hand", "eye-in-hand"],
+        default="eye-to-hand",
+        help="eye-to-hand: static camera, board on the hand (default); eye-in-hand: camera on the hand",
+    )
     parser.add_argument("--poses", type=int, default=None, help="number of poses (default 25; check: 8)")
     parser.add_argument(
         "--spread", type=float, default=30.0, help="orientation spread ± about every axis, degrees"

@@ -29,7 +29,7 @@ ROBOTS = ("sim-ur3", "ur3", "sim-panda")
 
 def configure(parser: argparse.ArgumentParser) -> None:
     """Add the ``capture`` options."""
-    parser.add_argument("--robot", choices=ROBOTS, required=True)
+    parser.add_argument("--robot", choices=ROBOTS, required=True, help="the real UR3 or a twin robot")
     parser.add_argument("--host", help="controller address of a real robot")
     parser.add_argument("--task", required=True, help="task name (its keyposes come from meta_labels.toml)")
     order = parser.add_mutually_exclusive_group()
@@ -39,7 +39,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     order.add_argument("--forward", dest="reverse", action="store_false", help="natural (forward) order")
     parser.add_argument("--episodes", type=int, required=True, help="episodes to record in this session")
     parser.add_argument("--out", type=Path, required=True, help="episode store folder (created if missing)")
-    parser.add_argument("--operator", choices=["terminal", "scripted"], default="terminal")
+    parser.add_argument(
+        "--operator",
+        choices=["terminal", "scripted"],
+        default="terminal",
+        help="terminal: a person in freedrive presses keys (default); scripted: the twin's virtual operator",
+    )
     parser.add_argument(
         "--seed", type=int, default=0, help="twin: episode i of the store uses task seed SEED + i"
     )

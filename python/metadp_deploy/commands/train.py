@@ -25,12 +25,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--val-data",
-        metavar="DIR",
-        help="separate validation dataset (default: hold out a share of --data, see train.val_fraction)",
+        metavar="DIR|synthetic:N",
+        help="separate validation dataset, of the same kind as --data (default: hold out a share of --data's "
+        "episodes, see train.val_fraction)",
     )
     parser.add_argument("--out", required=True, type=Path, metavar="RUN_DIR", help="run folder")
     parser.add_argument(
-        "--config", type=Path, metavar="FILE.toml", help="run config ([model], [loss], [train])"
+        "--config", type=Path, metavar="FILE.toml", help="run config ([model], [loss], [train], [data])"
     )
     parser.add_argument(
         "--preset", help="base preset: paper, cpu-small, tiny (default: the config's, else paper)"
@@ -42,7 +43,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--auto-workspace",
         action="store_true",
-        help="set the workspace bounds from the data's end-effector positions ± 0.04 m",
+        help="synthetic data: set the workspace bounds from its end-effector positions ± 0.04 m (an episode "
+        "store always gives its own bounds unless train.workspace_from_data = false)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 

@@ -419,7 +419,7 @@ def _stack(tensors: list[torch.Tensor], *, shared: bool) -> torch.Tensor:
     if not shared:
         return torch.stack(tensors)
     first = tensors[0]
-    storage = first.untyped_storage()._new_shared(len(tensors) * first.numel() * first.element_size())
+    storage = first.untyped_storage()._new_shared(len(tensors) * first.numel() * first.element_size())  # type: ignore[no-untyped-call]
     buf = first.new(storage).resize_(len(tensors), *first.shape)
     return torch.stack(tensors, out=buf)
 

@@ -99,12 +99,12 @@ class CameraStream:
     """
 
     name: str
-    K: NDArray[np.float64]
-    T_world_cam: NDArray[np.float64]
-    rgb: NDArray[np.uint8]
-    depth: NDArray[np.uint16] | NDArray[np.float32] | None = None
+    K: NDArray[Any]
+    T_world_cam: NDArray[Any]
+    rgb: NDArray[Any]
+    depth: NDArray[Any] | None = None
     depth_scale: float = 0.001
-    points: NDArray[np.float32] | None = None
+    points: NDArray[Any] | None = None
 
     @property
     def num_images(self) -> int:
@@ -227,14 +227,14 @@ class Episode:
     variation: int
     instructions: tuple[str, ...]
     robot: str
-    timestamps: NDArray[np.float64]
-    ee_pose: NDArray[np.float64]
-    gripper_open: NDArray[np.float32]
-    gripper_width: NDArray[np.float32]
-    joint_positions: NDArray[np.float64]
-    joint_velocities: NDArray[np.float64]
-    keyframes: NDArray[np.int64]
-    image_frames: NDArray[np.int64]
+    timestamps: NDArray[Any]
+    ee_pose: NDArray[Any]
+    gripper_open: NDArray[Any]
+    gripper_width: NDArray[Any]
+    joint_positions: NDArray[Any]
+    joint_velocities: NDArray[Any]
+    keyframes: NDArray[Any]
+    image_frames: NDArray[Any]
     cameras: tuple[CameraStream, ...]
     labels: tuple[str, ...] = ()
     metadata: Mapping[str, Any] = dataclasses.field(default_factory=dict)

@@ -8,9 +8,10 @@ own shard of every epoch. Rank 0 logs, validates and writes checkpoints.
 
 Determinism: the data order is a function of ``(seed, stage, epoch)``, the diffusion noise comes from a
 generator whose state is checkpointed, and so are the global torch/numpy/python RNG states (dropout, any
-augmentation drawn from them). With ``num_workers = 0`` a resumed run therefore equals an uninterrupted
-one bit for bit. With workers, a dataset whose randomness depends only on the item index (and the epoch,
-through ``set_epoch``) keeps that property.
+augmentation drawn from them). With ``num_workers = 0`` a resumed single-process run therefore equals an
+uninterrupted one bit for bit. With workers, a dataset whose randomness depends only on the item index (and
+the epoch, through ``set_epoch``) keeps that property. Multi-process runs save rank 0's RNG states only, so
+they resume correctly but not bit for bit.
 """
 
 from __future__ import annotations

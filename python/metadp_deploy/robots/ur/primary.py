@@ -371,8 +371,8 @@ class PrimaryClient:
 
     def _read(self) -> None:
         if self.thread_priority is not None:
-            # Beside a SCHED_FIFO servo thread, a reader that is preempted while it holds the GIL would stall the
-            # servo thread: keep it in the real-time class too (it sleeps in recv almost all the time).
+            # Beside a SCHED_FIFO servo thread, a reader that is preempted while it holds the GIL would stall
+            # the servo thread: keep it in the real-time class too (it sleeps in recv almost all the time).
             try:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.thread_priority))
             except (OSError, AttributeError) as exc:

@@ -118,10 +118,9 @@ class UR3Config:
         speedj_acceleration, stop_acceleration: rad/s² for speedj and for the program's stopj.
         spin_s: sleep until this long before the expected frame, then poll the socket without sleeping
             (0: plain blocking wait; costs CPU, lowers wake-up latency).
-        realtime_priority: SCHED_FIFO priority of the servo thread; the driver's reader threads get one less and
-            the GIL switch interval is cut to 0.2 ms, so no thread holding the GIL is preempted by ordinary
-            processes (None: normal scheduling; needs
-        CAP_SYS_NICE).
+        realtime_priority: SCHED_FIFO priority of the servo thread; the driver's reader threads get one less
+            and the GIL switch interval is cut to 0.2 ms, so no thread holding the GIL is preempted by
+            ordinary processes (None: normal scheduling; needs CAP_SYS_NICE).
         timer_slack_ns: timer slack of the servo thread (Linux prctl), ns; None leaves it.
         connect_timeout: seconds for each connection and the first state frame.
     """
@@ -197,7 +196,9 @@ class ServoLog:
 
     COLUMNS = ("recv", "send", "frame_time", "batch", "latency")
 
-    def __init__(self, capacity: int = 1 << 18) -> None:
+    def __init__(self, capacity: int = 1 << 16) -> None:
+        if capacity < 1:
+            raise ValueError(f"ServoLog capacity: expected >= 1, got {capacity}")
         self.capacity = capacity
         self._data = np.full((capacity, len(self.COLUMNS)), np.nan)
         self._n = 0
@@ -289,6 +290,10 @@ class UR3(Robot):
     def __str__(self) -> str:
         return f"UR3({self.config.host})"
 
+    def __enter__(self) -> UR3:
+        self.connect()
+        return self
+
     # ---- lifecycle ------------------------------------------------------------------------------------
     def connect(self) -> None:
         """Connect every interface, wait for the first state frame and (by default) start the control program.
@@ -310,7 +315,7 @@ class UR3(Robot):
         try:
             helper_prio = None if cfg.realtime_priority is None else max(1, cfg.realtime_priority - 1)
             if cfg.realtime_priority is not None:
-                # A short GIL switch interval lets the FIFO servo thread take the GIL quickly from other threads.
+                # A short GIL switch interval lets the FIFO servo thread take the GIL quickly from others.
                 sys.setswitchinterval(min(sys.getswitchinterval(), 2e-4))
             self.secondary = PrimaryClient(
                 cfg.host, cfg.secondary_port, timeout=cfg.connect_timeout, thread_priority=helper_prio

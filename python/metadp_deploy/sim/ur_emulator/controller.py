@@ -181,10 +181,9 @@ class Controller:
         unlock_delay: seconds after a protective stop before ``unlock protective stop`` is accepted.
         powered: start powered on with brakes released (RUNNING); else start in POWER_OFF.
         spin_s: the control clock sleeps until this long before each deadline, then spins.
-        realtime_priority: SCHED_FIFO priority for the control clock thread (programs run one below; None: normal
-            scheduling). A real
-            controller is a real-time system; give the emulator a priority above the client's when measuring
-            the client's timing on a loaded machine.
+        realtime_priority: SCHED_FIFO priority for the control clock thread (programs run one below;
+            None: normal scheduling). A real controller is a real-time system; give the emulator a priority
+            above the client's when measuring the client's timing on a loaded machine.
         allowed_hosts: hosts that programs may ``socket_open`` (None: any).
     """
 
