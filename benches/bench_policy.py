@@ -154,6 +154,7 @@ def run_one(name: str, opts: argparse.Namespace) -> dict[str, Any]:
         result[f"{key}_cached_s"] = best["cached"][0]
         result[f"{key}_uncached_s"] = best["uncached"][0]
         result[f"{key}_maxdiff_uncached"] = float((best["cached"][1] - best["uncached"][1]).abs().max())
+    result.update(_head_step(model, args, opts.head_calls))
     # the naive chain re-encodes every step; time all three at --naive-steps DDPM steps for a fair ratio
     n = opts.naive_steps
     best = _compare(
@@ -175,6 +176,37 @@ def run_one(name: str, opts: argparse.Namespace) -> dict[str, Any]:
     else:
         result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return result
+
+
+def _head_step(model: Any, args: tuple[Any, ...], calls: int) -> dict[str, Any]:
+    """One denoising step (the head alone), cached vs uncached, alternating call by call; medians."""
+    import copy
+
+    import torch
+
+    with torch.inference_mode():
+        ctx = model.encode(*args[:5])
+        cached = model.prepare_cache(copy.copy(ctx))
+        film = model.control(torch.tensor([50]), args[5])
+        x = torch.randn(1, 9, generator=torch.Generator().manual_seed(1))
+        for _ in range(2):
+            model.head(cached, x, film)
+            model.head(ctx, x, film, naive=True)
+        tc, tu = [], []
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            model.head(cached, x, film)
+            tc.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            model.head(ctx, x, film, naive=True)
+            tu.append(time.perf_counter() - t0)
+    tc.sort()
+    tu.sort()
+    return {
+        "head_calls": calls,
+        "head_cached_ms": 1e3 * tc[calls // 2],
+        "head_uncached_ms": 1e3 * tu[calls // 2],
+    }
 
 
 def _train_speed(model_cfg: Any, run: Any, batch: int, device: str, steps: int) -> dict[str, Any]:
@@ -242,6 +274,9 @@ def main() -> int:
     )
     parser.add_argument("--repeat", type=int, default=2, help="repetitions (best time is kept)")
     parser.add_argument("--train-steps", type=int, default=5)
+    parser.add_argument(
+        "--head-calls", type=int, default=20, help="alternating head calls for the per-step ratio"
+    )
     parser.add_argument("--json", help="write the results here")
     parser.add_argument("--one", help=argparse.SUPPRESS)
     opts = parser.parse_args()
@@ -267,6 +302,8 @@ def main() -> int:
             str(opts.repeat),
             "--train-steps",
             str(opts.train_steps),
+            "--head-calls",
+            str(opts.head_calls),
         ]
         res = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if res.returncode != 0:

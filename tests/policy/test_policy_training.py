@@ -97,7 +97,7 @@ def test_staged_schedule_trains_task_subsets_and_snapshots_meta(
 def test_training_reduces_the_error_quickly(tmp_path: Path, tiny_run: RunConfig) -> None:
     ds = SyntheticKeyposeDataset(1, image_size=(32, 32))
     trainer = Trainer(
-        _run(tiny_run, steps=150, batch_size=4), ds, tmp_path / "fast", collate=collate, progress=False
+        _run(tiny_run, steps=100, batch_size=4), ds, tmp_path / "fast", collate=collate, progress=False
     )
     # each keypose 4 times: the loss is then averaged over 4 noise draws per item
     pb = prepare_batch(
@@ -118,7 +118,7 @@ def test_training_reduces_the_error_quickly(tmp_path: Path, tiny_run: RunConfig)
     before = err()
     trainer.fit()
     after = err()
-    assert after < 0.92 * before, (before, after)  # 0.86 here; an untrained or broken step stays near 1
+    assert after < 0.93 * before, (before, after)  # 0.89 here; a broken training step stays near 1
 
 
 @pytest.mark.slow

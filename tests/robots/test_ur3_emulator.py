@@ -25,9 +25,8 @@ from metadp_deploy.sim.ur_emulator import EmulatorConfig, EmulatorPorts, UREmula
 pytestmark = pytest.mark.sim
 
 #: Tracking tolerance of the twin behind the emulator for a 0.6 rad/s sine streamed at 125 Hz: every measured
-#: joint vector lies within this (rad, max over joints) of the streamed path as it was up to 4 periods before
-#: (the lag varies with the host's scheduling); after the stream stops the arm settles on the last target
-#: within SETTLE_TOL.
+#: joint vector lies within this (rad, max over joints) of one of the 10 targets sent before it (the lag varies
+#: with the host's scheduling); after the stream stops the arm settles on the last target within SETTLE_TOL.
 TRACKING_TOL = 4e-3
 SETTLE_TOL = 1e-3
 
@@ -42,7 +41,10 @@ def wait_for(cond: Callable[[], bool], timeout: float = 5.0) -> bool:
 
 
 def client_config(emu: UREmulator, **kw: object) -> UR3Config:
+    """Client settings for the emulator's ports. The test machine is a shared 2-core VM that can stall a
+    process for 100+ ms, so the stale limit and the program's read timeout are raised (unless overridden)."""
     p = emu.ports
+    kw = {"stale_periods": 60.0, "read_timeout_ms": 200, **kw}
     return UR3Config(
         realtime_port=p.realtime,
         primary_port=p.primary,
@@ -72,17 +74,22 @@ def sine(q0: NDArray[np.float64], t: float) -> NDArray[np.float64]:
     return out
 
 
-def stream(robot: UR3, q0: NDArray[np.float64], seconds: float) -> tuple[list[int], list[RobotState]]:
-    """Stream the sine, indexed by frame count (the controller's clock), for ``seconds``."""
-    k0 = robot._frames
-    ks, states = [], []
-    for _ in range(int(seconds / robot.period)):
+def stream(
+    robot: UR3, q0: NDArray[np.float64], seconds: float
+) -> tuple[list[RobotState], list[list[NDArray[np.float64]]]]:
+    """Stream the sine for ``seconds``, one step per frame wake-up (a late wake-up slows the sine down
+    instead of making it jump). Returns the states and, for each, the targets sent in the 10 calls before it."""
+    states: list[RobotState] = []
+    recent: list[list[NDArray[np.float64]]] = []
+    sent: list[NDArray[np.float64]] = []
+    for n in range(int(seconds / robot.period)):
         s = robot.wait_state()
-        k = robot._frames - k0
-        robot.servo_joints(sine(q0, (k + 1) * robot.period))
-        ks.append(k)
         states.append(s)
-    return ks, states
+        recent.append(sent[-10:] if sent else [q0])
+        target = sine(q0, (n + 1) * robot.period)
+        robot.servo_joints(target)
+        sent.append(target)
+    return states, recent
 
 
 def test_connect_read_state_and_stream_at_125hz(emu: UREmulator, robot: UR3) -> None:
@@ -94,31 +101,32 @@ def test_connect_read_state_and_stream_at_125hz(emu: UREmulator, robot: UR3) -> 
     np.testing.assert_allclose(s.tcp_pose[:3], emu.plant.tcp_pose()[:3], atol=1e-3)
     assert s.program_running and not s.is_fault
     q0 = s.q.copy()
-    ks, states = stream(robot, q0, 2.0)
-    errs = [
-        min(np.max(np.abs(st.q - sine(q0, (k - lag) * robot.period))) for lag in range(5))
-        for k, st in zip(ks, states, strict=True)
-    ]
+    states, recent = stream(robot, q0, 2.0)
+    errs = [min(float(np.max(np.abs(st.q - t))) for t in ts) for st, ts in zip(states, recent, strict=True)]
     settle = int(0.3 / robot.period)
     assert max(errs[settle:]) < TRACKING_TOL
     # the twin itself (not only the frames) settles on the last target
-    last = sine(q0, (ks[-1] + 1) * robot.period)
+    last = sine(q0, len(states) * robot.period)
     assert wait_for(lambda: bool(np.max(np.abs(emu.joint_positions() - last)) < SETTLE_TOL), 1.0)
     stats = emu.stats()
     assert stats.protective_stops == 0
     # a sanity bound only (the benchmark measures misses): the 2-core test machine is shared and loaded
-    assert stats.missed_servo_cycles <= 0.2 * len(ks)
+    assert stats.missed_servo_cycles <= 0.2 * len(states)
     log = robot.servo_log.arrays()
     assert np.nanmax(log["latency"]) < 3 * robot.period
 
 
 def test_e_series_version_streams_at_500hz() -> None:
     cfg = EmulatorConfig(ports=EmulatorPorts.free(), version="5.9", plant="kinematic")
-    with UREmulator(cfg) as emu, UR3(client_config(emu, gripper=False)) as robot:
+    # 500 periods (1 s) before a state counts as stale: the shared test machine stalls processes at times
+    with UREmulator(cfg) as emu, UR3(client_config(emu, gripper=False, stale_periods=500)) as robot:
         assert robot.control_rate_hz == 500.0
         assert robot.realtime_state is not None and robot.realtime_state.length == 1140
         q0 = robot.read_state().q.copy()
-        stream(robot, q0, 1.0)
+        try:
+            stream(robot, q0, 1.0)
+        except RobotFaultError as exc:
+            raise AssertionError(f"{exc}; emulator: {emu.controller.protective_stop_reason}") from exc
         assert emu.stats().protective_stops == 0
 
 

@@ -290,7 +290,7 @@ class Trainer:
         self.model = MetaDPModel(self.run.model).to(self.device)
         self.bank = InstructionBank(self.run.model.language)
         self.diffusion = Diffusion(self.run.model.diffusion)
-        self.optimizer = torch.optim.AdamW(_param_groups(self.model, tc.weight_decay), lr=tc.lr)
+        self.optimizer = torch.optim.AdamW(_param_groups(self.model, tc.weight_decay), lr=tc.lr, foreach=True)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.device.type == "cuda" and tc.amp == "fp16")
         self.ema: dict[str, torch.Tensor] | None = None
         if tc.ema_decay is not None:

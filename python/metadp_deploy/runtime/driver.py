@@ -75,7 +75,7 @@ class _Motion:
     cycle: int = 0
     t_start: float = 0.0
     phase: str = "arm"  # "arm" → "gripper" → done
-    gripper_t0: float = 0.0
+    gripper_cycles: int = 0  # control cycles since the gripper command (the robot's clock)
     gripper_hist: list[tuple[float, float]] = dataclasses.field(default_factory=list)
 
 
@@ -423,22 +423,26 @@ class DriverCore:
                 self._fail_active(self._holding_reason or "braked", state="holding")
                 return
             motion.phase = "gripper"
-            motion.gripper_t0 = time.monotonic()
+            motion.gripper_cycles = 0
             if state.gripper.is_open != motion.target.gripper_open:
                 self.robot.set_gripper(motion.target.gripper_open)
-            else:
-                motion.gripper_t0 -= self.config.gripper_timeout  # nothing to wait for
+            else:  # nothing to wait for
+                motion.gripper_cycles = math.ceil(self.config.gripper_timeout / self.period)
 
     def _gripper_step(self, motion: _Motion, state: RobotState) -> None:
         if self._q_cmd is None:
             raise RuntimeError("no commanded joint state")
         self.robot.servo_joints(self._q_cmd)
         now = time.monotonic()
-        motion.gripper_hist.append((now, state.gripper.width))
+        # Gripper time runs on the robot's clock (cycles × period), so a late or lock-step robot is judged
+        # by what it did, not by the host's wall clock.
+        motion.gripper_cycles += 1
+        t_g = motion.gripper_cycles * self.period
+        motion.gripper_hist.append((t_g, state.gripper.width))
         settle = self.config.gripper_settle
-        old = [w for (t, w) in motion.gripper_hist if now - t >= settle]
-        settled = bool(old) and abs(old[-1] - state.gripper.width) < 5e-4 and now - motion.gripper_t0 > settle
-        if settled or now - motion.gripper_t0 >= self.config.gripper_timeout:
+        old = [w for (t, w) in motion.gripper_hist if t_g - t >= settle]
+        settled = bool(old) and abs(old[-1] - state.gripper.width) < 5e-4 and t_g > settle
+        if settled or t_g >= self.config.gripper_timeout:
             goal = motion.traj.goal
             err_p = float(np.linalg.norm(state.tcp_pose[:3] - goal[:3]))
             err_r = quat_angle(state.tcp_pose[3:], goal[3:])
@@ -482,5 +486,3 @@ def pose_error(a: F64, b: F64) -> tuple[float, float]:
     """Position (m) and orientation (rad) difference of two ``(7,)`` poses."""
     return float(np.linalg.norm(a[:3] - b[:3])), quat_angle(a[3:], b[3:])
 
-
-_ = math  # math is used by type annotations in subclasses

@@ -271,6 +271,8 @@ class UR3(Robot):
         self._target_time = math.nan
         self._target_sent = True
         self._last_target: NDArray[np.float64] | None = None
+        # the last servoj target actually sent: what the controller compares the next one against
+        self._sent_target: NDArray[np.float64] | None = None
         self._freedrive_action = FreedriveAction.NOOP
         self._callback: ServoCallback | None = None
         self._program_active = False
@@ -480,6 +482,7 @@ class UR3(Robot):
             self._program_active = False
             self._mode = ControlMode.IDLE
             self._last_target = None
+            self._sent_target = None
             self._freedrive_action = FreedriveAction.NOOP
         self._texts_at_start = self.primary.text_count
         self.secondary.send_script(program)
@@ -676,6 +679,10 @@ class UR3(Robot):
             if mode == ControlMode.FREEDRIVE:
                 values = (float(self._freedrive_action), 0.0, 0.0, 0.0, 0.0, 0.0)
                 self._freedrive_action = FreedriveAction.NOOP
+            elif mode == ControlMode.SERVOJ:
+                self._sent_target = np.array(values)
+            elif mode == ControlMode.SPEEDJ:
+                self._sent_target = None  # the controller leaves servo mode: the next servoj starts from q
         timeout = clamp_read_timeout_ms(self.config.read_timeout_ms, self.period)
         try:
             msg = pack_message(timeout, values, mode, scaled=mode != ControlMode.FREEDRIVE)
@@ -749,9 +756,11 @@ class UR3(Robot):
     def _store_target(self, q: NDArray[np.float64], t_call: float) -> None:
         target = self.check_joint_target(q)
         if self.config.check_speed:
+            # Compare with what the controller will compare with: the last target it was sent (targets stored
+            # but overtaken before a frame never reach it), or the arm's position before the first one.
             ref = (
-                self._last_target
-                if self._last_target is not None
+                self._sent_target
+                if self._sent_target is not None
                 else (self._state.q if self._state else None)
             )
             if ref is not None:
@@ -831,6 +840,7 @@ class UR3(Robot):
             if on:
                 self._mode = ControlMode.FREEDRIVE
                 self._freedrive_action = FreedriveAction.START
+                self._sent_target = None
             elif self._mode == ControlMode.FREEDRIVE:
                 self._freedrive_action = FreedriveAction.STOP
                 self._last_target = None
