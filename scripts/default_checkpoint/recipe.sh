@@ -2,10 +2,10 @@
 # Recipe of the default checkpoint shipped in metadp_deploy/assets/default_checkpoint.
 # Runs the project's own commands: twin demonstrations → training → packaging → evaluation.
 #   usage: scripts/default_checkpoint/recipe.sh WORK_DIR [STEPS]
-# On the 2-core CPU VM it was built on, STEPS=250 took about 30 minutes (see the runtime README).
+# The shipped checkpoint used STEPS=150 (about 33 minutes on a loaded 2-core CPU VM; see the runtime README).
 set -euo pipefail
 WORK=${1:?usage: recipe.sh WORK_DIR [STEPS]}
-STEPS=${2:-250}
+STEPS=${2:-150}
 HERE=$(cd "$(dirname "$0")" && pwd)
 REPO=$(cd "$HERE/../.." && pwd)
 MDP=${MDP:-metadp-deploy}

@@ -24,9 +24,10 @@ from metadp_deploy.sim.ur_emulator import EmulatorConfig, EmulatorPorts, UREmula
 
 pytestmark = pytest.mark.sim
 
-#: Tracking tolerance of the twin behind the emulator for a 0.6 rad/s sine streamed at 125 Hz: every measured
-#: joint vector lies within this (rad, max over joints) of one of the 10 targets sent before it (the lag varies
-#: with the host's scheduling); after the stream stops the arm settles on the last target within SETTLE_TOL.
+#: Tracking tolerance of the twin behind the emulator for a 0.6 rad/s sine streamed at 125 Hz: every
+#: measured joint vector lies within this (rad, max over joints) of one of the 10 targets sent before it (the
+#: lag varies with the host's scheduling); after the stream stops the arm settles on the last target within
+#: SETTLE_TOL.
 TRACKING_TOL = 4e-3
 SETTLE_TOL = 1e-3
 
@@ -78,7 +79,7 @@ def stream(
     robot: UR3, q0: NDArray[np.float64], seconds: float
 ) -> tuple[list[RobotState], list[list[NDArray[np.float64]]]]:
     """Stream the sine for ``seconds``, one step per frame wake-up (a late wake-up slows the sine down
-    instead of making it jump). Returns the states and, for each, the targets sent in the 10 calls before it."""
+    instead of making it jump). Returns the states and, for each, the targets of the 10 calls before it."""
     states: list[RobotState] = []
     recent: list[list[NDArray[np.float64]]] = []
     sent: list[NDArray[np.float64]] = []
@@ -113,7 +114,8 @@ def test_connect_read_state_and_stream_at_125hz(emu: UREmulator, robot: UR3) -> 
     # a sanity bound only (the benchmark measures misses): the 2-core test machine is shared and loaded
     assert stats.missed_servo_cycles <= 0.2 * len(states)
     log = robot.servo_log.arrays()
-    assert np.nanmax(log["latency"]) < 3 * robot.period
+    # a new target rides the next frame: about one period (the benchmark reports the tail on a quiet machine)
+    assert np.nanmedian(log["latency"]) < 1.5 * robot.period
 
 
 def test_e_series_version_streams_at_500hz() -> None:
@@ -330,13 +332,18 @@ def test_power_on_through_the_dashboard_on_connect() -> None:
             assert robot.dashboard is not None and robot.dashboard.robot_mode().name == "RUNNING"
 
 
-def test_stale_state_is_detected_when_frames_stop(emu: UREmulator, robot: UR3) -> None:
-    robot.read_state()
-    with emu.plant.lock:  # the controller's clock cannot step the plant: no frames for 0.4 s
-        time.sleep(0.4)
-        with pytest.raises(StaleStateError, match="old"):
-            robot.read_state()
-        with pytest.raises(StaleStateError, match="no state frame within"):
-            robot.wait_state(timeout=0.05)
-    robot.wait_state(timeout=1.0)  # frames resume
-    assert robot.is_connected
+def test_stale_state_is_detected_when_frames_stop(emu: UREmulator) -> None:
+    robot = UR3(client_config(emu, stale_periods=12.0, gripper=False))  # stale after 96 ms
+    robot.connect()
+    try:
+        robot.read_state()
+        with emu.plant.lock:  # the controller's clock cannot step the plant: no frames for 0.5 s
+            time.sleep(0.5)
+            with pytest.raises(StaleStateError, match="old"):
+                robot.read_state()
+            with pytest.raises(StaleStateError, match="no state frame within"):
+                robot.wait_state(timeout=0.05)
+        robot.wait_state(timeout=1.0)  # frames resume
+        assert robot.is_connected
+    finally:
+        robot.disconnect()

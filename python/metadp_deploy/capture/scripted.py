@@ -117,6 +117,8 @@ class ScriptedOperator:
         self.settle = settle
         self.rest_tol = 5e-3
         self.episodes: dict[int, ScriptedEpisode] = {}
+        self.max_redos = 3
+        self._redos: dict[tuple[int, int], int] = {}
         self._current = -1
 
     def _noop(self, _state: RobotState) -> None:
@@ -139,6 +141,7 @@ class ScriptedOperator:
             targets[name] = np.asarray(kp.T_base_tcp, dtype=np.float64)
             labels.append(kp.label)
         self.episodes[episode] = ScriptedEpisode(seed=seed, targets=targets, expert_labels=labels)
+        self._redos = {}
         self._current = episode
         if not reverse:
             self._reset(seed)
@@ -187,8 +190,23 @@ class ScriptedOperator:
         return Action.RECORD
 
     def confirm(self, prompt: Prompt, warnings: Sequence[str]) -> bool:
-        """Log the warnings; keep or redo as configured (the next request moves the arm again)."""
-        self.episodes[prompt.episode].warnings.append(list(warnings))
+        """Log the warnings; keep or redo as configured (the next request moves the arm again).
+
+        A keypose that still warns after ``max_redos`` redos is kept (a warning a redo cannot fix, such as
+        a gripper that never reports the object), so the virtual operator never loops forever.
+        """
+        ep = self.episodes[prompt.episode]
+        ep.warnings.append(list(warnings))
+        key = (prompt.episode, prompt.step)
+        self._redos[key] = self._redos.get(key, 0) + 1
+        if not self.keep_warnings and self._redos[key] > self.max_redos:
+            logger.warning(
+                "scripted operator: keeping %s after %d redos: %s",
+                prompt.keypose.name,
+                self.max_redos,
+                list(warnings),
+            )
+            return True
         return self.keep_warnings
 
     def end_episode(self, episode: int, written: bool) -> None:
