@@ -42,7 +42,14 @@ class Cfg:
 def test_round_trip(tmp_path: Path) -> None:
     cfg = from_dict(
         Cfg,
-        {"name": "x", "steps": 3, "mode": "fast", "bounds": [1, 2, 3.5], "limits": {"speed": 0.5}, "out": "o"},
+        {
+            "name": "x",
+            "steps": 3,
+            "mode": "fast",
+            "bounds": [1, 2, 3.5],
+            "limits": {"speed": 0.5},
+            "out": "o",
+        },
     )
     assert cfg.mode is Mode.FAST and cfg.bounds == (1.0, 2.0, 3.5) and cfg.limits.speed == 0.5
     assert cfg.out == Path("o")
@@ -76,7 +83,7 @@ def test_errors_name_the_field(data: dict[str, object], match: str) -> None:
 def test_load_toml_errors(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text("name = \n")
-    with pytest.raises(ConfigError, match="bad.toml: not valid TOML"):
+    with pytest.raises(ConfigError, match=r"bad\.toml: not valid TOML"):
         load_toml(Cfg, bad)
     other = tmp_path / "other.toml"
     other.write_text('name = "x"\n')

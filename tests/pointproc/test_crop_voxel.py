@@ -181,5 +181,6 @@ def test_thread_pool_works_in_a_forked_child(rng: np.random.Generator) -> None:
     want = pc.farthest_point_sampling_batched(pts[None].repeat(2, 0), 32)  # uses the parent's pool
     ctx = mp.get_context("fork")
     with ctx.Pool(1) as pool:
-        got = pool.apply_async(pc.farthest_point_sampling_batched, (pts[None].repeat(2, 0), 32)).get(timeout=60)
+        job = pool.apply_async(pc.farthest_point_sampling_batched, (pts[None].repeat(2, 0), 32))
+        got = job.get(timeout=60)
     np.testing.assert_array_equal(got, want)

@@ -208,3 +208,23 @@ def test_target_needing_too_much_joint_acceleration_is_refused(
     assert status.state == "refused"
     assert status.reason.startswith("joint_acceleration")
     _assert_holds(core)
+
+
+def test_blocked_arm_holds_on_tracking_error(driver: tuple[DriverCore, list[MotionStatus]]) -> None:
+    core, statuses = driver
+    robot = core.robot
+    tcp = robot.read_state().tcp_pose
+    # A static wall 6 cm to the side of the gripper, in the way of a 20 cm move.
+    wall = tcp.copy()
+    wall[1] += 0.06 + 0.05
+    wall[3:] = [0, 0, 0, 1]
+    robot.world.add_box((0.2, 0.05, 0.3), wall)  # type: ignore[attr-defined]
+    status = core.submit(_target(core, (0.0, 0.2, 0.0), target_id=12))
+    assert status.state == "accepted"
+    assert core.wait_idle(10.0)
+    final = [s for s in statuses if s.target_id == 12][-1]
+    assert final.state == "holding", final
+    assert final.reason.startswith("tracking error")
+    time.sleep(0.3)  # the arm relaxes out of the contact, then stays
+    _assert_holds(core)
+    assert np.linalg.norm(robot.read_state().tcp_pose[:3] - tcp[:3]) < 0.15  # it never reached the far side

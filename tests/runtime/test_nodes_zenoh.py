@@ -149,14 +149,14 @@ def test_malformed_and_replayed_targets_are_dropped(rig: Rig) -> None:
     z.put(rig.keys.target, bytes(raw))
     time.sleep(0.2)
     np.testing.assert_allclose(rig.robot.read_state().q, q_before, atol=2e-4)
-    # A real target from the controller, executed once; then the same payload again (a replay).
+    # A real target from the controller and, right behind it, the same payload again (a replay, still fresh).
     payload = rig.controller.seq.encode(
         MotionTarget(target_id=60, pose=rig.goal((0.02, 0, 0)), gripper_open=True)
     )
     z.put(rig.keys.target, payload)
+    z.put(rig.keys.target, payload)
     rig.controller.wait_status(60, {"arrived"}, timeout=10)
     q_after = rig.robot.read_state().q.copy()
-    z.put(rig.keys.target, payload)
     deadline = time.monotonic() + 2
     while rig.driver.targets.dropped["replay"] == 0 and time.monotonic() < deadline:
         time.sleep(0.02)
@@ -164,6 +164,11 @@ def test_malformed_and_replayed_targets_are_dropped(rig: Rig) -> None:
     assert rig.driver.targets.dropped["decode"] == 1
     assert rig.driver.targets.dropped["field"] == 1
     assert rig.driver.targets.dropped["replay"] == 1
+    # The same payload much later: stale (and a replay); dropped too.
+    time.sleep(rig.core.config.safety.max_target_age)
+    z.put(rig.keys.target, payload)
+    time.sleep(0.3)
+    assert rig.driver.targets.dropped["stale"] + rig.driver.targets.dropped["replay"] == 2
     assert rig.core.stats.accepted == 1
     np.testing.assert_allclose(rig.robot.read_state().q, q_after, atol=2e-4)
     assert np.linalg.norm(q_before - q_after) > 1e-3

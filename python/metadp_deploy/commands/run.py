@@ -54,7 +54,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--backend",
         choices=("emulator", "direct"),
-        help="sim-ur3: emulator (UR emulator + UR socket client, real time; default) or direct (lock-step twin)",
+        help="sim-ur3: emulator (UR emulator + UR client, real time; default) or direct (lock-step twin)",
     )
     parser.add_argument("--gui", action="store_true", help="show the PyBullet window (twin)")
     parser.add_argument("--record", type=Path, metavar="FILE.rrd", help="save a rerun recording")

@@ -218,7 +218,7 @@ def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps:
         core.start()
         seq = Sequencer("controller")
         labels = [env.task.stage_label(i) for i in range(3)]
-        for i in range(steps):
+        for i in range(-1, steps):  # step -1 warms up (first-call allocations), not recorded
             t0 = time.perf_counter()
             frames = {}
             for c in cams:
@@ -251,6 +251,8 @@ def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps:
             core.wait_idle(20.0)
             if st.state != "accepted":
                 raise RuntimeError(f"bench target refused: {st.reason}")
+            if i < 0:
+                continue
             rows["frame"].append(t1 - t0)
             rows["pointmaps"].append(t2 - t1)
             rows["policy"].append(t3 - t2)

@@ -55,6 +55,8 @@ class DriverConfig:
             ``wait_state`` returns at once; a real robot paces itself).
         state_every: report the state every this many cycles.
         stale_limit: the loop ends when no state frame arrived for this long, s (shorter gaps are skipped).
+        tracking_limit: hold when the measured TCP is farther than this from the commanded one during a
+            motion, m (a collision or a blocked arm; the arm then holds where it is).
     """
 
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
@@ -63,6 +65,7 @@ class DriverConfig:
     pace_idle: bool = False
     state_every: int = 4
     stale_limit: float = 1.0
+    tracking_limit: float = 0.05
 
 
 @dataclasses.dataclass
@@ -382,9 +385,9 @@ class DriverCore:
             try:
                 self.robot.servo_joints(self._q_cmd)
             except RobotCommandError as exc:  # e.g. the robot was moved under us: hold where it is
-                logger.warning("hold setpoint refused (%s); holding the measured position", exc)
-                self._q_cmd = state.q.copy()
-                self.robot.servo_joints(self._q_cmd)
+                logger.warning("hold setpoint refused (%s); stopping and holding the measured position", exc)
+                self.robot.stop()
+                self._q_cmd = None
             return
         if motion.joint_traj is not None:
             motion.cycle += 1
@@ -405,6 +408,20 @@ class DriverCore:
         t = motion.cycle * self.period
         if self._q_cmd is None:
             raise RuntimeError("no commanded joint state")
+        lag = float(np.linalg.norm(self.kin.forward(state.q)[:3] - self.kin.forward(self._q_cmd)[:3]))
+        if lag > self.config.tracking_limit:
+            # The arm does not follow (blocked by an obstacle, or a collision): stop and hold where it is
+            # (the next cycles stream the measured position).
+            self.robot.stop()
+            self._q_cmd = None
+            self.stats.refused["tracking"] = self.stats.refused.get("tracking", 0) + 1
+            logger.warning("holding: tracking error %.1f mm", lag * 1e3)
+            self._fail_active(
+                f"tracking error: the TCP is {lag * 1e3:.0f} mm from the commanded pose "
+                f"(limit {self.config.tracking_limit * 1e3:.0f} mm); blocked or in collision",
+                state="holding",
+            )
+            return
         try:
             q = self.kin.solve(motion.traj.sample(t).pose, self._q_cmd)
         except IKError as exc:  # pre-checked; reaching this means the model and the path disagree
@@ -485,4 +502,3 @@ class DriverCore:
 def pose_error(a: F64, b: F64) -> tuple[float, float]:
     """Position (m) and orientation (rad) difference of two ``(7,)`` poses."""
     return float(np.linalg.norm(a[:3] - b[:3])), quat_angle(a[3:], b[3:])
-

@@ -160,6 +160,8 @@ def _plan(
         T[:3, 3] = T0[:3, 3] + (T_goal[:3, 3] - T0[:3, 3]) * s
         T[:3, :3] = slerp_matrix(T0[:3, :3], T_goal[:3, :3], s)
         q_next = robot.plant.ik(T, prev)
+        if q_next is None:  # the local solver got stuck (joint limits): restart it, keep the nearest solution
+            q_next = robot.plant.ik_global(T, prev, restarts=24, keep=6)
         if q_next is None:
             raise ExpertError(f"{robot}: IK failed at {T[:3, 3].round(4).tolist()} (step {k}/{n})")
         if np.max(np.abs(q_next - prev)) > 0.5:
