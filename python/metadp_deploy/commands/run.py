@@ -95,6 +95,11 @@ def main(args: argparse.Namespace) -> int:
     else:
         from metadp_deploy.runtime.embedded import TwinRunConfig, run_twin
 
+        if args.robot == "sim-panda" and args.checkpoint is None and args.policy == "metadp":
+            logger.warning(
+                "the packaged default checkpoint was trained for sim-ur3 peg-insertion; on sim-panda it only "
+                "exercises the pipeline (train a Panda checkpoint with scripts/default_checkpoint/recipe.sh)"
+            )
         if args.gui:
             raise ValueError("--gui: this build of the twin renders headless only (PyBullet DIRECT mode)")
         cfg = TwinRunConfig(
