@@ -12,6 +12,12 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+# Re-exported: the conversions live in metadp_deploy.transforms, shared with the twin and the planner.
+from metadp_deploy.transforms import matrix_to_pose as matrix_to_pose
+from metadp_deploy.transforms import matrix_to_quat as matrix_to_quat
+from metadp_deploy.transforms import pose_to_matrix as pose_to_matrix
+from metadp_deploy.transforms import quat_to_matrix as quat_to_matrix
+
 Mat4 = NDArray[np.float64]
 
 
@@ -52,61 +58,6 @@ def matrix_to_rotvec(R: ArrayLike) -> NDArray[np.float64]:
         return np.zeros(3)
     angle = 2.0 * math.atan2(s, float(q[3]))
     return np.asarray(xyz / s * angle, dtype=np.float64)
-
-
-def matrix_to_quat(R: ArrayLike) -> NDArray[np.float64]:
-    """Unit quaternion ``[qx, qy, qz, qw]`` with ``qw >= 0`` of a ``(3, 3)`` rotation matrix."""
-    m = np.asarray(R, dtype=np.float64).reshape(3, 3)
-    # Shepperd's method: pick the largest diagonal term for numerical stability.
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0.0:
-        s = math.sqrt(tr + 1.0) * 2.0
-        q = np.array([(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s])
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2.0
-        q = np.array([0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s])
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2.0
-        q = np.array([(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s])
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2.0
-        q = np.array([(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s])
-    q = q / np.linalg.norm(q)
-    if q[3] < 0.0:
-        q = -q
-    return np.asarray(q, dtype=np.float64)
-
-
-def quat_to_matrix(q: ArrayLike) -> NDArray[np.float64]:
-    """``(3, 3)`` rotation matrix of a quaternion ``[qx, qy, qz, qw]`` (normalised first).
-
-    Raises:
-        ValueError: the quaternion has zero or non-finite norm.
-    """
-    x, y, z, w = np.asarray(q, dtype=np.float64).reshape(4)
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if not math.isfinite(n) or n < 1e-12:
-        raise ValueError(f"quaternion must have a finite non-zero norm, got {[x, y, z, w]}")
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def pose_to_matrix(pose: ArrayLike) -> Mat4:
-    """4×4 transform of a ``(7,)`` pose ``[x, y, z, qx, qy, qz, qw]``."""
-    p = np.asarray(pose, dtype=np.float64).reshape(7)
-    return make_transform(quat_to_matrix(p[3:]), p[:3])
-
-
-def matrix_to_pose(T: ArrayLike) -> NDArray[np.float64]:
-    """``(7,)`` pose ``[x, y, z, qx, qy, qz, qw]`` (``qw >= 0``) of a 4×4 transform."""
-    M = np.asarray(T, dtype=np.float64)
-    return np.concatenate([M[:3, 3], matrix_to_quat(M[:3, :3])])
 
 
 def euler_xyz_to_matrix(rx: float, ry: float, rz: float) -> NDArray[np.float64]:

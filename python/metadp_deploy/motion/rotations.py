@@ -13,6 +13,9 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from metadp_deploy.transforms import matrix_to_pose, pose_to_matrix, quat_to_matrix
+from metadp_deploy.transforms import matrix_to_quat as quat_from_matrix
+
 F64 = NDArray[np.float64]
 
 __all__ = [
@@ -114,51 +117,3 @@ def quat_slerp(a: F64, b: F64, s: float) -> F64:
     bb = b if float(np.dot(a, b)) >= 0 else -b
     rel = quat_multiply(quat_conjugate(a), bb)
     return quat_normalize(quat_multiply(a, quat_from_rotvec(s * quat_to_rotvec(rel))))
-
-
-def quat_to_matrix(q: F64) -> F64:
-    """``(3, 3)`` rotation matrix of a unit xyzw quaternion."""
-    x, y, z, w = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def quat_from_matrix(m: ArrayLike) -> F64:
-    """Unit xyzw quaternion (``qw >= 0``) of a ``(3, 3)`` rotation matrix."""
-    r = np.asarray(m, dtype=np.float64)
-    tr = float(r[0, 0] + r[1, 1] + r[2, 2])
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = np.array([(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s])
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
-        q = np.array([0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s])
-    elif r[1, 1] > r[2, 2]:
-        s = math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
-        q = np.array([(r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s])
-    else:
-        s = math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
-        q = np.array([(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s])
-    q = np.asarray(q / np.linalg.norm(q), dtype=np.float64)
-    out: F64 = q if q[3] >= 0 else -q
-    return out
-
-
-def pose_to_matrix(pose: ArrayLike) -> F64:
-    """``(4, 4)`` transform of a ``(7,)`` pose."""
-    p = np.asarray(pose, dtype=np.float64)
-    t = np.eye(4)
-    t[:3, :3] = quat_to_matrix(p[3:] / np.linalg.norm(p[3:]))
-    t[:3, 3] = p[:3]
-    return t
-
-
-def matrix_to_pose(t: ArrayLike) -> F64:
-    """``(7,)`` pose (``qw >= 0``) of a ``(4, 4)`` transform."""
-    m = np.asarray(t, dtype=np.float64)
-    return np.concatenate([m[:3, 3], quat_from_matrix(m[:3, :3])])

@@ -23,6 +23,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from metadp_deploy._optional import require_package
 
+# Re-exported for the twin's modules: the conversions live in metadp_deploy.transforms.
+from metadp_deploy.transforms import matrix_to_pose as matrix_to_pose
+from metadp_deploy.transforms import pose_to_matrix as pose_to_matrix
+
 logger = logging.getLogger(__name__)
 
 __all__ = ["SceneError", "SimConfig", "SimWorld", "matrix_to_pose", "pose_to_matrix"]
@@ -39,47 +43,6 @@ class SceneError(ValueError):
 def pybullet_module() -> ModuleType:
     """Import pybullet (the ``sim`` extra) with a clear error when it is missing."""
     return require_package("pybullet", extra="sim")
-
-
-def pose_to_matrix(pose: ArrayLike) -> NDArray[np.float64]:
-    """``(7,)`` ``[x, y, z, qx, qy, qz, qw]`` → ``(4, 4)`` homogeneous matrix."""
-    arr = np.asarray(pose, dtype=np.float64)
-    if arr.shape != (7,):
-        raise ValueError(f"pose: expected shape (7,) [x, y, z, qx, qy, qz, qw], got {arr.shape}")
-    x, y, z, w = arr[3:] / np.linalg.norm(arr[3:])
-    T = np.eye(4)
-    T[:3, :3] = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ]
-    T[:3, 3] = arr[:3]
-    return T
-
-
-def matrix_to_pose(T: ArrayLike) -> NDArray[np.float64]:
-    """``(4, 4)`` homogeneous matrix → ``(7,)`` pose with a unit quaternion (xyzw, ``qw >= 0``)."""
-    M = np.asarray(T, dtype=np.float64)
-    if M.shape != (4, 4):
-        raise ValueError(f"T: expected shape (4, 4), got {M.shape}")
-    R = M[:3, :3]
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = np.array([(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s])
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2
-        q = np.array([0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s])
-    elif R[1, 1] > R[2, 2]:
-        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2
-        q = np.array([(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s])
-    else:
-        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2
-        q = np.array([(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s])
-    q /= np.linalg.norm(q)
-    if q[3] < 0:
-        q = -q
-    return np.concatenate([M[:3, 3], q])
 
 
 @dataclasses.dataclass(frozen=True)
