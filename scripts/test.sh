@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Sets everything up on a fresh machine (CPython 3.11 + a Rust toolchain) and runs the whole test suite:
-# Rust unit tests, lint and type checks, then pytest. Usage: bash scripts/test.sh [pytest args...]
+# Rust unit tests, lint and type checks, then pytest (the default selection, then the slow tests).
+# Usage: bash scripts/test.sh [pytest args...]   (with arguments, only `pytest ARGS` runs after the checks)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
@@ -24,4 +25,10 @@ mypy
 python -m mypy.stubtest metadp_deploy._pointproc
 
 echo "== pytest"
-python -m pytest "$@"
+if [ "$#" -gt 0 ]; then
+  python -m pytest "$@"
+else
+  # The default selection (fast; not slow, gpu or hardware), then the slow tests (a few minutes more).
+  python -m pytest
+  python -m pytest -m "slow and not gpu and not hardware"
+fi
