@@ -100,8 +100,6 @@ def main(args: argparse.Namespace) -> int:
                 "the packaged default checkpoint was trained for sim-ur3 peg-insertion; on sim-panda it only "
                 "exercises the pipeline (train a Panda checkpoint with scripts/default_checkpoint/recipe.sh)"
             )
-        if args.gui:
-            raise ValueError("--gui: this build of the twin renders headless only (PyBullet DIRECT mode)")
         cfg = TwinRunConfig(
             robot=args.robot,
             task=args.task,
@@ -113,6 +111,7 @@ def main(args: argparse.Namespace) -> int:
             episode=EpisodeConfig(max_keyposes=args.max_keyposes, steps=args.steps),
             realtime=args.realtime,
             backend=args.backend,
+            gui=args.gui,
         )
         recorder = None
         if args.record is not None:

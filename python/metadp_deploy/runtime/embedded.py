@@ -58,6 +58,7 @@ class TwinRunConfig:
         backend: for ``sim-ur3``: ``"emulator"`` (the twin behind the UR controller emulator, driven by the
             project's UR socket client, as a real UR3 is) or ``"direct"`` (the twin robot object, lock-step);
             ``sim-panda`` is always direct. None: emulator for sim-ur3.
+        gui: show the twin in PyBullet's GUI window (needs a display).
     """
 
     robot: str = "sim-ur3"
@@ -73,6 +74,7 @@ class TwinRunConfig:
     realtime: bool = False
     variation: int = 0
     backend: Literal["emulator", "direct"] | None = None
+    gui: bool = False
 
 
 class TwinCameraSource:
@@ -201,7 +203,9 @@ def twin_nodes(cfg: TwinRunConfig, *, predictor: Predictor | None = None) -> Twi
     backend = cfg.backend or ("emulator" if cfg.robot == "sim-ur3" else "direct")
     if backend == "emulator" and cfg.robot != "sim-ur3":
         raise ValueError(f"backend: the UR emulator drives sim-ur3 only, got robot {cfg.robot!r}")
-    env = TwinEnv(task, robot=cfg.robot, realtime=cfg.realtime)
+    from metadp_deploy.sim.world import SimConfig
+
+    env = TwinEnv(task, robot=cfg.robot, realtime=cfg.realtime, sim_config=SimConfig(gui=cfg.gui))
     lock = threading.RLock()
     sessions: list[Any] = []
     emulator: Any = None

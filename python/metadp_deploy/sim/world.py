@@ -11,6 +11,7 @@ import dataclasses
 import itertools
 import logging
 import math
+import os
 import struct
 import tempfile
 import zlib
@@ -53,11 +54,14 @@ class SimConfig:
         physics_dt: the physics time step, seconds (every :meth:`SimWorld.step` is a whole number of these).
         gravity: gravity along world z, m/s².
         solver_iterations: PyBullet's constraint solver iterations per step.
+        gui: open PyBullet's GUI window instead of the headless DIRECT client (needs a display; the
+            cameras still render with the CPU renderer, so images are the same in both modes).
     """
 
     physics_dt: float = 0.002
     gravity: float = -9.81
     solver_iterations: int = 100
+    gui: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.physics_dt) and 1e-4 <= self.physics_dt <= 0.02):
@@ -88,8 +92,17 @@ class SimWorld:
     def __init__(self, config: SimConfig | None = None) -> None:
         self.config = config or SimConfig()
         self.p = pybullet_module()
-        self.client: int = self.p.connect(self.p.DIRECT)
+        if self.config.gui and not os.environ.get("DISPLAY"):
+            # PyBullet's GUI client ends the whole process when it cannot reach an X server: check first.
+            raise RuntimeError("gui: no display (DISPLAY is unset); run without --gui for the headless twin")
+        mode = self.p.GUI if self.config.gui else self.p.DIRECT
+        self.client: int = self.p.connect(mode)
         if self.client < 0:
+            if self.config.gui:
+                raise RuntimeError(
+                    "pybullet: could not open the GUI window (is a display available? DISPLAY is unset or "
+                    "another GUI client is already open); run without --gui for the headless twin"
+                )
             raise RuntimeError("pybullet: could not open a DIRECT physics client")
         self.p.setTimeStep(self.config.physics_dt, physicsClientId=self.client)
         self.p.setGravity(0, 0, self.config.gravity, physicsClientId=self.client)

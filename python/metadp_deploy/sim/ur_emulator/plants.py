@@ -203,8 +203,7 @@ class TwinPlant:
             world with a bare UR3 at ``q0`` is created and owned (closed by :meth:`close`).
         q0: initial joints for a new arm.
         lock: the lock that guards the arm's PyBullet client; pass the one other users of the world share.
-        gui: open the new world in PyBullet's GUI (needs a display, and a twin whose ``SimConfig`` has
-        ``gui``).
+        gui: open the new world in PyBullet's GUI window (needs a display).
     """
 
     def __init__(
@@ -215,19 +214,12 @@ class TwinPlant:
         lock: threading.RLock | None = None,
         gui: bool = False,
     ) -> None:
-        import dataclasses
-
         from metadp_deploy.sim.plant import UR3Plant
         from metadp_deploy.sim.world import SimConfig, SimWorld
 
         self._owns_world = arm is None
         if arm is None:
-            if gui:
-                if "gui" not in {f.name for f in dataclasses.fields(SimConfig)}:
-                    raise ValueError("the twin's SimWorld has no GUI mode (SimConfig has no 'gui' field)")
-                world = SimWorld(SimConfig(gui=True))  # type: ignore[call-arg]
-            else:
-                world = SimWorld()
+            world = SimWorld(SimConfig(gui=gui))
             arm = UR3Plant(world, q0=UR3_HOME if q0 is None else q0)
         if not isinstance(arm, UR3Plant):
             raise TypeError(
