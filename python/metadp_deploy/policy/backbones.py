@@ -15,6 +15,7 @@ weights file. Nothing is downloaded; a missing file is an error naming the optio
 
 from __future__ import annotations
 
+import abc
 import logging
 import warnings
 import zipfile
@@ -49,7 +50,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 LEVELS = ("res1", "res2", "res3", "res4", "res5")
 
 
-class Backbone(nn.Module):
+class Backbone(nn.Module, abc.ABC):
     """Base: normalises the input and returns ``{resK: (B, C_K, H/2^K, W/2^K)}`` up to ``top_level``."""
 
     channels: tuple[int, int, int, int, int]
@@ -64,8 +65,9 @@ class Backbone(nn.Module):
         std: torch.Tensor = self.std  # type: ignore[assignment]
         return (rgb - mean) / std
 
+    @abc.abstractmethod
     def features(self, x: torch.Tensor, top_level: str) -> dict[str, torch.Tensor]:
-        raise NotImplementedError
+        """Feature maps by level name (``"res1"`` …), computed up to ``top_level`` only."""
 
     def forward(self, rgb: torch.Tensor, top_level: str = "res5") -> dict[str, torch.Tensor]:
         return self.features(self.normalize(rgb), top_level)

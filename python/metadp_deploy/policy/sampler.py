@@ -8,6 +8,7 @@ and noise draws. Position and rotation have separate schedules but share the tim
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 from typing import Literal
 
@@ -28,7 +29,7 @@ def timesteps(num_train_steps: int, num_inference_steps: int) -> list[int]:
 
 
 @dataclasses.dataclass
-class Sampler:
+class Sampler(abc.ABC):
     """Base class: ``timesteps`` to visit and a ``step`` that maps ``(x_t, ε̂) → x_{t_prev}``."""
 
     schedule: Schedule
@@ -46,11 +47,11 @@ class Sampler:
         """Whether step ``index`` draws fresh Gaussian noise."""
         return False
 
+    @abc.abstractmethod
     def step(
         self, index: int, sample: torch.Tensor, eps: torch.Tensor, noise: torch.Tensor | None
     ) -> torch.Tensor:
         """One reverse step for ``sample, eps (B, D)``; ``noise (B, D)`` when :meth:`needs_noise`."""
-        raise NotImplementedError
 
     def _x0(self, sample: torch.Tensor, eps: torch.Tensor, a_t: torch.Tensor) -> torch.Tensor:
         x0 = (sample - (1 - a_t) ** 0.5 * eps) / a_t**0.5

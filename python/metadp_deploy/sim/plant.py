@@ -18,6 +18,7 @@ applied: wrong shape, NaN/inf, position outside the joint limits, speed above th
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import enum
 import logging
@@ -284,7 +285,7 @@ class Gripper:
                 self._setpoint_width = self._target_width
 
 
-class ArmPlant:
+class ArmPlant(abc.ABC):
     """A fixed-base arm with a gripper in a :class:`SimWorld`, commanded by joint targets.
 
     Subclasses load the model and set the joint indices, limits and TCP link.
@@ -443,13 +444,13 @@ class ArmPlant:
         )
         return np.array([*st[6], *st[7]], dtype=np.float64)
 
+    @abc.abstractmethod
     def fk(self, q: ArrayLike) -> NDArray[np.float64]:
         """``T_base_tcp`` (4×4) for joint positions ``q`` (analytic where available)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def ik(self, T_base_tcp: ArrayLike, q_near: ArrayLike) -> NDArray[np.float64] | None:
         """Joints that put the TCP at ``T_base_tcp`` (4×4), closest to ``q_near``; None if unreachable."""
-        raise NotImplementedError
 
     def ik_global(
         self, T_base_tcp: ArrayLike, q_near: ArrayLike, *, restarts: int = 48, keep: int = 4
