@@ -2,10 +2,10 @@
 # Recipe of the default checkpoint shipped in metadp_deploy/assets/default_checkpoint.
 # Runs the project's own commands: twin demonstrations → training → packaging → evaluation.
 #   usage: scripts/default_checkpoint/recipe.sh WORK_DIR [STEPS]
-# The shipped checkpoint used STEPS=150 (about 33 minutes on a loaded 2-core CPU VM; see the runtime README).
+# The shipped checkpoint used STEPS=3000 (about 25 minutes of an idle 2-core CPU VM; see the runtime README).
 set -euo pipefail
 WORK=${1:?usage: recipe.sh WORK_DIR [STEPS]}
-STEPS=${2:-150}
+STEPS=${2:-3000}
 HERE=$(cd "$(dirname "$0")" && pwd)
 REPO=$(cd "$HERE/../.." && pwd)
 MDP=${MDP:-metadp-deploy}
