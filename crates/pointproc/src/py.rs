@@ -114,6 +114,20 @@ fn frame<'a>(
         .map_err(|e| value_err(format!("{pre}{e}")))
 }
 
+/// The frame and filter of the single-camera functions, validated.
+fn single_frame<'a>(
+    depth: &'a DepthArg<'_>,
+    k: &PyReadonlyArray2<'_, f64>,
+    t_world_cam: &PyReadonlyArray2<'_, f64>,
+    depth_scale: f64,
+    min_depth: f64,
+    max_depth: f64,
+    bbox: &BoxArg<'_>,
+) -> PyResult<(DepthFrame<'a>, Filter)> {
+    let f = frame(None, depth, k, t_world_cam, depth_scale)?;
+    Ok((f, Filter::new(min_depth, max_depth, parse_box(bbox)?)?))
+}
+
 /// Organized (H, W, 3) float32 world map, NaN where invalid or outside the box.
 #[pyfunction]
 #[pyo3(signature = (depth, k, t_world_cam, depth_scale, min_depth, max_depth, bbox=None))]
@@ -127,8 +141,15 @@ fn depth_to_points_organized<'py>(
     max_depth: f64,
     bbox: BoxArg<'py>,
 ) -> PyResult<Bound<'py, PyArray3<f32>>> {
-    let f = frame(None, &depth, &k, &t_world_cam, depth_scale)?;
-    let filt = Filter::new(min_depth, max_depth, parse_box(&bbox)?)?;
+    let (f, filt) = single_frame(
+        &depth,
+        &k,
+        &t_world_cam,
+        depth_scale,
+        min_depth,
+        max_depth,
+        &bbox,
+    )?;
     let (h, w) = (f.height, f.width);
     let out = py.detach(|| {
         let mut out = vec![0.0_f32; 3 * h * w];
@@ -151,8 +172,15 @@ fn depth_to_points_compact<'py>(
     max_depth: f64,
     bbox: BoxArg<'py>,
 ) -> PyResult<(Points<'py>, Indices<'py>)> {
-    let f = frame(None, &depth, &k, &t_world_cam, depth_scale)?;
-    let filt = Filter::new(min_depth, max_depth, parse_box(&bbox)?)?;
+    let (f, filt) = single_frame(
+        &depth,
+        &k,
+        &t_world_cam,
+        depth_scale,
+        min_depth,
+        max_depth,
+        &bbox,
+    )?;
     let c = py.detach(|| depth::compact(&[f], &filt));
     let n = c.pixels.len();
     let pts = Array2::from_shape_vec((n, 3), c.points).map_err(|e| value_err(e.to_string()))?;

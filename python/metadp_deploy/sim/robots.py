@@ -214,6 +214,15 @@ class SimRobot(Robot):
         self._last_cmd = None
 
 
+def _world_with_table(world: SimWorld | None) -> tuple[SimWorld, bool]:
+    """``(world, owned)``: the given world, or a new one with a table at z = 0 that the robot owns."""
+    if world is not None:
+        return world, False
+    w = SimWorld(SimConfig())
+    w.add_table()
+    return w, True
+
+
 class SimUR3(SimRobot):
     """The twin UR3 (CB3): 125 Hz control by default (500 Hz like an e-Series with ``control_rate_hz=500``).
 
@@ -232,10 +241,7 @@ class SimUR3(SimRobot):
         realtime: bool = False,
         q0: NDArray[np.float64] | None = None,
     ) -> None:
-        owns = world is None
-        w = world if world is not None else SimWorld(SimConfig())
-        if owns:
-            w.add_table()
+        w, owns = _world_with_table(world)
         super().__init__(
             UR3Plant(w, q0=q0), control_rate_hz=control_rate_hz, realtime=realtime, owns_world=owns
         )
@@ -252,10 +258,7 @@ class SimPanda(SimRobot):
         realtime: bool = False,
         q0: NDArray[np.float64] | None = None,
     ) -> None:
-        owns = world is None
-        w = world if world is not None else SimWorld(SimConfig())
-        if owns:
-            w.add_table()
+        w, owns = _world_with_table(world)
         super().__init__(
             PandaPlant(w, q0=q0), control_rate_hz=control_rate_hz, realtime=realtime, owns_world=owns
         )
