@@ -414,6 +414,9 @@ class _ChunkFile:
         if self.blosc:
             from numcodecs import blosc
 
+            # c-blosc reads past the end of a truncated buffer: check the header's compressed size first.
+            if len(raw) < 16 or int.from_bytes(raw[12:16], "little") != len(raw):
+                raise ValueError(f"chunk {first}: truncated or corrupt blosc chunk ({len(raw)} bytes)")
             raw = blosc.decompress(raw)
         if len(raw) != self.nbytes:
             raise ValueError(f"chunk {first}: {len(raw)} bytes, expected {self.nbytes}")

@@ -55,6 +55,14 @@ def read_dat(path: str | os.PathLike[str]) -> list[Any]:
         raw = p.read_bytes()
     except OSError as exc:
         raise DataImportError(f"{p}: cannot read ({exc})") from exc
+    # c-blosc reads past the end of a truncated buffer (a segfault, not an error): check the 16-byte header's
+    # compressed size (bytes 12..16, little-endian) against the file before decompressing.
+    declared = int.from_bytes(raw[12:16], "little") if len(raw) >= 16 else -1
+    if declared != len(raw):
+        raise DataImportError(
+            f"{p}: not a blosc-compressed file or truncated (header declares {declared} bytes, "
+            f"file has {len(raw)})"
+        )
     try:
         from numcodecs import blosc
 
