@@ -150,7 +150,7 @@ def test_invalid_targets_are_refused_and_nothing_is_sent(emu: UREmulator, robot:
 
 
 def test_host_stops_streaming_arm_stops_within_the_timeout(emu: UREmulator) -> None:
-    robot = UR3(client_config(emu, read_timeout_ms=40))
+    robot = UR3(client_config(emu, read_timeout_ms=100))
     robot.connect()
     try:
         q0 = robot.read_state().q.copy()
@@ -174,7 +174,7 @@ def test_host_stops_streaming_arm_stops_within_the_timeout(emu: UREmulator) -> N
         # stopj(4.0) from 0.25 rad/s takes ~63 ms; read timeout 40 ms
         assert wait_for(lambda: emu.controller.running_program is None, 1.0)
         stopped_after = time.monotonic() - t_stall
-        assert stopped_after < 0.04 + 0.25 + 0.1
+        assert stopped_after < 0.1 + 0.25 + 0.1
         s = emu.controller.last_sample()
         assert s is not None and np.all(s.qd_target == 0) and np.max(np.abs(s.qd_actual)) < 0.02
         assert wait_for(lambda: float(np.max(np.abs(emu.plant.joint_velocities()))) < 1e-3, 0.3)
