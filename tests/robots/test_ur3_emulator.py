@@ -171,7 +171,7 @@ def test_host_stops_streaming_arm_stops_within_the_timeout(emu: UREmulator) -> N
         assert moving is not None and moving.qd_target[0] > 0.2
         t_stall = time.monotonic()
         stall["on"] = True
-        # stopj(4.0) from 0.25 rad/s takes ~63 ms; read timeout 40 ms
+        # stopj(4.0) from 0.25 rad/s takes ~63 ms; read timeout 100 ms
         assert wait_for(lambda: emu.controller.running_program is None, 1.0)
         stopped_after = time.monotonic() - t_stall
         assert stopped_after < 0.1 + 0.25 + 0.1
