@@ -118,6 +118,23 @@ def test_connect_read_state_and_stream_at_125hz(emu: UREmulator, robot: UR3) -> 
     assert np.nanmedian(log["latency"]) < 1.5 * robot.period
 
 
+def test_a_target_stored_after_a_frame_is_never_overtaken(emu: UREmulator, robot: UR3) -> None:
+    """wait_state() returns only after that frame's message went out: a target stored in reply is the one the
+    next frame sends, however fast the caller replies (a reply that overtook the pending target left it unsent,
+    and the next step then implied a jump of two periods: a UR speed refusal mid-motion)."""
+    q0 = robot.read_state().q.copy()
+    step = np.array([1.0, 0.5, 0.5, 1.0, 1.0, 1.0]) * 1e-4
+    target = q0
+    for n in range(300):
+        robot.wait_state()
+        sent = robot.sent_target
+        if n > 0:  # the target stored in reply to the previous frame went out with this frame
+            assert sent is not None
+            np.testing.assert_array_equal(sent, target)
+        target = q0 + (n + 1) * step
+        robot.servo_joints(target)  # at once: the fastest possible reply
+
+
 def test_e_series_version_streams_at_500hz() -> None:
     cfg = EmulatorConfig(ports=EmulatorPorts.free(), version="5.9", plant="kinematic")
     # 500 periods (1 s) before a state counts as stale: the shared test machine stalls processes at times

@@ -569,6 +569,13 @@ class UR3(Robot):
         return st
 
     @property
+    def sent_target(self) -> NDArray[np.float64] | None:
+        """``(6,)`` rad: the last servoj target sent to the controller (None before the first, or after a
+        stop or speedj, when the controller's next servoj starts from the measured joints)."""
+        with self._cond:
+            return None if self._sent_target is None else self._sent_target.copy()
+
+    @property
     def realtime_state(self) -> RealtimeState | None:
         """The last parsed realtime frame (all controller fields)."""
         return self._rt_state
@@ -636,12 +643,7 @@ class UR3(Robot):
                 rt_state = states[-1]
                 expected_next = t_recv + self.period
                 state = self._make_state(rt_state, t_recv)
-                with self._cond:
-                    self._rt_state = rt_state
-                    self._state = state
-                    self._frames += len(states)
-                    self._cond.notify_all()
-                t_send, latency = self._send_setpoint(state)
+                t_send, latency = self._send_setpoint(state, rt_state, len(states))
                 self.servo_log.record(t_recv, t_send, rt_state.test_value, len(states), latency)
         except (OSError, ConnectionError) as exc:
             reason = str(exc) or type(exc).__name__
@@ -653,12 +655,32 @@ class UR3(Robot):
             if self.reverse is not None:
                 self.reverse.drop()  # send nothing further
 
-    def _send_setpoint(self, state: RobotState) -> tuple[float, float]:
-        """Send this cycle's message (called in the servo thread). Returns (send time, new-target latency)."""
+    def _publish(self, state: RobotState, rt_state: RealtimeState, frames: int) -> None:
+        """Make a received frame visible to read_state()/wait_state() (call holding ``self._cond``)."""
+        self._rt_state = rt_state
+        self._state = state
+        self._frames += frames
+        self._cond.notify_all()
+
+    def _send_setpoint(self, state: RobotState, rt_state: RealtimeState, frames: int) -> tuple[float, float]:
+        """Send this cycle's message and publish the frame (called in the servo thread).
+
+        The target for this frame is picked up and the frame published to the waiters of wait_state() under
+        one lock: a target stored in reply to the frame therefore always goes out with a later frame. (Waking
+        the waiters first let a fast reply overtake the target about to be sent, which was then never sent;
+        the next step implied a jump of two periods and was refused as too fast.)
+
+        Returns:
+            ``(send time, new-target latency)``, NaN when nothing was sent.
+        """
         reverse = self.reverse
         if not self._program_active or reverse is None:
+            with self._cond:
+                self._publish(state, rt_state, frames)
             return math.nan, math.nan
         if reverse.poll_closed():
+            with self._cond:
+                self._publish(state, rt_state, frames)
             self._on_program_ended()
             return math.nan, math.nan
         callback = self._callback
@@ -683,6 +705,7 @@ class UR3(Robot):
                 self._sent_target = np.array(values)
             elif mode == ControlMode.SPEEDJ:
                 self._sent_target = None  # the controller leaves servo mode: the next servoj starts from q
+            self._publish(state, rt_state, frames)
         timeout = clamp_read_timeout_ms(self.config.read_timeout_ms, self.period)
         try:
             msg = pack_message(timeout, values, mode, scaled=mode != ControlMode.FREEDRIVE)
