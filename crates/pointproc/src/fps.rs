@@ -8,12 +8,13 @@
 //! distance zero is chosen, as textbook FPS does.
 //!
 //! * [`Method::Vanilla`] is that definition, one pass over the cloud per sample: the reference path.
-//! * [`Method::Bucket`] builds a kd-tree over the cloud whose leaves are buckets of a few hundred points
-//!   and keeps, per node, its bounding box and the exact maximum of `d` inside it (in the spirit of
-//!   QuickFPS, Han et al. 2023). A node is skipped when its box is so far from the new sample that no
-//!   point inside can get closer to it than its current `d` (checked with a margin larger than `f32`
-//!   rounding, so skipping never changes a value). The maximum at the root is the next sample, so the
-//!   result is identical to the vanilla path, while late samples touch only a few buckets.
+//! * [`Method::Bucket`] sorts the cloud into buckets of at most a few hundred points (a counting sort
+//!   by Morton-ordered grid cell, with a binary tree over the cell ranges) and keeps, per node, its
+//!   bounding box and the exact maximum of `d` inside it (in the spirit of QuickFPS, Han et al. 2023).
+//!   A node is skipped when its box is so far from the new sample that no point inside can get closer to
+//!   it than its current `d` (checked with a margin larger than `f32` rounding, so skipping never
+//!   changes a value). The maximum at the root is the next sample, so the result is identical to the
+//!   vanilla path, while late samples touch only a few buckets.
 //!
 //! The hot loops are compiled for AVX-512, AVX2 and baseline x86-64 and the best one is picked at run
 //! time (see [`crate::isa`]), so a wheel built on any machine runs at full speed on machines with and
@@ -33,10 +34,10 @@ pub enum Method {
 
 /// Points per bucket at most (leaf size of the kd-tree).
 pub const LEAF_SIZE: usize = 256;
-/// Relative margin on the box test: larger than the `f32` rounding error of a squared distance
-/// (about 5 ulp ≈ 3e-7), so a skipped box is one whose points provably keep their `d`.
-const BOX_MARGIN: f64 = 1e-6;
-const MAX_DEPTH: usize = 40;
+/// Relative margin on the box test, computed in `f32`: larger than the rounding error of a point's
+/// squared distance (≤ 5 ulp ≈ 6e-7) plus that of the box distance itself (≤ 6 ulp), so a skipped box is
+/// one whose points provably keep their `d`.
+const BOX_MARGIN: f32 = 1e-5;
 
 /// Structure-of-arrays copy of the finite points, with the map back to input indices.
 struct Soa {
@@ -99,26 +100,57 @@ pub fn farthest_point_sampling(
             "start: expected 0 <= start < {n}, got {start}"
         )));
     }
-    let soa = to_soa(points, skip_nonfinite)?;
-    let valid = soa.xs.len();
-    let Ok(start_j) = soa.index.binary_search(&(start as u32)) else {
-        return Err(Error::value(format!(
+    let bad_start = || {
+        Error::value(format!(
             "start: point {start} is not finite and cannot be the first sample"
-        )));
+        ))
     };
-    if k == 0 || k > valid {
-        return Err(Error::value(format!(
+    let bad_k = |valid: usize| {
+        Error::value(format!(
             "k: expected 1 <= k <= {valid} (the number of valid points), got {k}"
-        )));
-    }
-    let picked = match method {
-        Method::Vanilla => vanilla(&soa, k, start_j),
-        Method::Bucket => BucketTree::build(&soa).sample(k, start_j),
+        ))
     };
-    Ok(picked
-        .into_iter()
-        .map(|j| i64::from(soa.index[j as usize]))
-        .collect())
+    let not_finite = |i: usize| {
+        let p = &points[3 * i..3 * i + 3];
+        Error::value(format!(
+            "points: point {i} is not finite ({}, {}, {}); remove it or pass nonfinite='skip'",
+            p[0], p[1], p[2]
+        ))
+    };
+    if !points[3 * start..3 * start + 3]
+        .iter()
+        .all(|v| v.is_finite())
+        && skip_nonfinite
+    {
+        return Err(bad_start());
+    }
+    match method {
+        Method::Vanilla => {
+            let soa = to_soa(points, skip_nonfinite)?;
+            let valid = soa.xs.len();
+            let start_j = soa
+                .index
+                .binary_search(&(start as u32))
+                .map_err(|_| bad_start())?;
+            if k == 0 || k > valid {
+                return Err(bad_k(valid));
+            }
+            Ok(vanilla(&soa, k, start_j)
+                .into_iter()
+                .map(|j| i64::from(soa.index[j as usize]))
+                .collect())
+        }
+        Method::Bucket => pool::install(|| {
+            let s = scan(points);
+            if let (Some(i), false) = (s.first_bad, skip_nonfinite) {
+                return Err(not_finite(i));
+            }
+            if k == 0 || k > s.valid {
+                return Err(bad_k(s.valid));
+            }
+            Ok(BucketTree::build(points, s.lo, s.hi, start).sample(k))
+        }),
+    }
 }
 
 /// FPS for each of `b` clouds of `n` points (`3·b·n` floats), in parallel. Returns `b·k` indices.
@@ -192,6 +224,41 @@ fn update_max_generic<const BITS_MIN: bool>(
     m
 }
 
+/// [`update_max_generic`] for slices whose length is a multiple of [`LANES`] (padded leaves): whole
+/// vectors only, no remainder loop.
+#[inline(always)]
+fn update_max_lanes<const BITS_MIN: bool>(
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    dist: &mut [f32],
+    p: [f32; 3],
+) -> u32 {
+    let mut m = [0_u32; LANES];
+    let lanes = xs
+        .chunks_exact(LANES)
+        .zip(ys.chunks_exact(LANES))
+        .zip(zs.chunks_exact(LANES))
+        .zip(dist.chunks_exact_mut(LANES));
+    for (((x, y), z), d) in lanes {
+        for i in 0..LANES {
+            let dx = x[i] - p[0];
+            let dy = y[i] - p[1];
+            let dz = z[i] - p[2];
+            let nd = (dx * dx + dy * dy) + dz * dz;
+            let bits = if BITS_MIN {
+                nd.to_bits().min(d[i].to_bits())
+            } else {
+                let cur = d[i];
+                (if nd < cur { nd } else { cur }).to_bits()
+            };
+            d[i] = f32::from_bits(bits);
+            m[i] = m[i].max(bits);
+        }
+    }
+    m.into_iter().max().unwrap_or(0)
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2")]
 fn update_max_avx512(xs: &[f32], ys: &[f32], zs: &[f32], dist: &mut [f32], p: [f32; 3]) -> u32 {
@@ -224,8 +291,25 @@ pub fn kernel_name() -> &'static str {
     crate::isa::current().name()
 }
 
+/// First position of `dist` whose bit pattern is `bits` (0 when none), 16 lanes at a time.
+#[inline(always)]
 fn first_with_bits(dist: &[f32], bits: u32) -> usize {
-    dist.iter().position(|d| d.to_bits() == bits).unwrap_or(0)
+    let mut chunks = dist.chunks_exact(16);
+    for (c, chunk) in chunks.by_ref().enumerate() {
+        let mut mask = 0_u32;
+        for (i, d) in chunk.iter().enumerate() {
+            mask |= u32::from(d.to_bits() == bits) << i;
+        }
+        if mask != 0 {
+            return 16 * c + mask.trailing_zeros() as usize;
+        }
+    }
+    let tail = dist.len() - dist.len() % 16;
+    chunks
+        .remainder()
+        .iter()
+        .position(|d| d.to_bits() == bits)
+        .map_or(0, |i| tail + i)
 }
 
 // ---- vanilla ----------------------------------------------------------------------------------------
@@ -268,252 +352,682 @@ fn vanilla(s: &Soa, k: usize, start: usize) -> Vec<u32> {
 
 // ---- bucket -----------------------------------------------------------------------------------------
 
+/// The build sorts the points into the cells of a grid over their bounding box, `2^TOP_BITS` cells a
+/// side, numbered in Morton order (a counting sort: one histogram pass, one scatter pass). A binary tree
+/// over the Morton ranges of cells makes the nodes, a leaf being a range of at most [`LEAF_SIZE`]
+/// points (or a single cell). A leaf over [`OVERFULL`]·[`LEAF_SIZE`] points (a dense cell, e.g. when a
+/// far outlier stretched the box) is sorted again by a finer grid of `2^NESTED_BITS` cells a side over
+/// its own box, up to [`MAX_LEVELS`] times. The scatter is stable, so each leaf holds its points in input
+/// order, which is what the tie rule needs. Each leaf is padded to a multiple of [`LANES`] points with
+/// points at infinity whose `d` is 0 (never above a real point's, and after them), so the distance
+/// kernel runs whole vectors only.
+const TOP_BITS: u32 = 5;
+const NESTED_BITS: u32 = 3;
+const OVERFULL: usize = 4;
+const MAX_LEVELS: usize = 4;
+/// Vector width the leaves are padded to.
+const LANES: usize = 16;
+
+fn padded(m: usize) -> usize {
+    m.div_ceil(LANES) * LANES
+}
+
+/// A node while the tree is built (split into [`NodeBox`] and [`Link`] for sampling).
 #[derive(Debug, Clone, Copy)]
 struct Node {
     lo: [f32; 3],
     hi: [f32; 3],
+    /// Tree positions of a leaf's points (`end − start` real points, then padding).
     start: u32,
     end: u32,
-    /// Child node indices; `left == 0` marks a leaf (the root is node 0 and is nobody's child).
-    left: u32,
-    right: u32,
-    /// Exact maximum of `d` over the node's points, and the position holding it (lowest input index on ties).
+    first_child: u32,
+    /// Number of children (contiguous from `first_child`); 0 for a leaf.
+    children: u32,
+}
+
+impl Node {
+    fn leaf(count: usize) -> Self {
+        Node {
+            lo: [0.0; 3],
+            hi: [0.0; 3],
+            start: 0,
+            end: count as u32,
+            first_child: 0,
+            children: 0,
+        }
+    }
+
+    fn count(&self) -> usize {
+        (self.end - self.start) as usize
+    }
+}
+
+/// The hot half of a node: its tight box and the exact maximum of `d` over its points.
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(32))]
+struct NodeBox {
+    lo: [f32; 3],
     max_d: f32,
+    hi: [f32; 3],
+    _pad: f32,
+}
+
+/// The rest of a node.
+#[derive(Debug, Clone, Copy)]
+struct Link {
+    /// A leaf's padded range of tree positions.
+    start: u32,
+    end: u32,
+    first_child: u32,
+    /// Number of children (contiguous from `first_child`); 0 for a leaf.
+    children: u32,
+    /// Tree position holding `max_d` (lowest input index on ties).
     max_pos: u32,
 }
 
 struct BucketTree {
+    /// Points in tree order: each leaf's points contiguous and in input order, then its padding.
     xs: Vec<f32>,
     ys: Vec<f32>,
     zs: Vec<f32>,
     dist: Vec<f32>,
-    /// Position in the tree order → position in the `Soa` (whose order is the input order).
+    /// Tree position → input index (`u32::MAX` for padding).
     order: Vec<u32>,
-    nodes: Vec<Node>,
+    /// Per node (node 0 is the root; children have larger indices than their parent): the box and the
+    /// maximum of `d` (what the traversal reads most), and the point range and children.
+    boxes: Vec<NodeBox>,
+    links: Vec<Link>,
+    /// Per node: its maximum changed in the current step (always all false between steps).
+    dirty: Vec<bool>,
+    /// Tree position of the input point `start` given to [`BucketTree::build`].
+    start_pos: usize,
 }
 
-/// Subtrees larger than this are built on two threads (`rayon::join`).
-const PARALLEL_BUILD: usize = 32_768;
+/// The bit of `v` (< 2^10) at position `i` moved to position `3·i`.
+const fn spread3(v: u32) -> u32 {
+    let mut out = 0;
+    let mut i = 0;
+    while i < 10 {
+        out |= ((v >> i) & 1) << (3 * i);
+        i += 1;
+    }
+    out
+}
 
-/// Build the subtree over `pts` (whose first element sits at `offset` in the whole array) with the
-/// given bounds. Node indices in the result are relative to its own root (index 0).
-fn build_subtree(
-    pts: &mut [[f32; 4]],
-    scratch: &mut [[f32; 4]],
-    offset: usize,
+const SPREAD: [u32; 64] = {
+    let mut t = [0_u32; 64];
+    let mut i = 0;
+    while i < 64 {
+        t[i] = spread3(i as u32);
+        i += 1;
+    }
+    t
+};
+
+/// Maps points to grid cells over a box: `bits` (≤ 6) bits per axis, Morton-ordered cell ids.
+#[derive(Clone, Copy)]
+struct Grid {
+    lo: [f32; 3],
+    scale: [f32; 3],
+    max_q: f32,
+    bits: u32,
+}
+
+impl Grid {
+    fn new(lo: [f32; 3], hi: [f32; 3], bits: u32) -> Self {
+        let side = (1_u32 << bits) as f32;
+        let mut scale = [0.0_f32; 3];
+        for a in 0..3 {
+            let ext = hi[a] - lo[a];
+            // A flat axis (or one whose extent overflows) puts everything in cell 0 along it.
+            scale[a] = if ext > 0.0 && ext.is_finite() {
+                side / ext
+            } else {
+                0.0
+            };
+        }
+        Grid {
+            lo,
+            scale,
+            max_q: side - 1.0,
+            bits,
+        }
+    }
+
+    fn cells(&self) -> usize {
+        1 << (3 * self.bits)
+    }
+
+    /// Cell of a finite point inside the grid's box.
+    #[inline(always)]
+    fn cell(&self, x: f32, y: f32, z: f32) -> u32 {
+        let q = |v: f32, a: usize| {
+            let c = ((v - self.lo[a]) * self.scale[a]).clamp(0.0, self.max_q);
+            // SAFETY: `c` is in [0, 63] (clamped, and never NaN: `v`, `lo` and `scale` are finite and
+            // `v − lo` is at most the finite extent), so the conversion is exact in range.
+            unsafe { c.to_int_unchecked::<u32>() }
+        };
+        SPREAD[q(x, 0) as usize] | (SPREAD[q(y, 1) as usize] << 1) | (SPREAD[q(z, 2) as usize] << 2)
+    }
+}
+
+/// A binary tree over the Morton ranges of a cell histogram given as exclusive prefix sums
+/// (`prefix.len() = cells + 1`): a node covering more than [`LEAF_SIZE`] points and more than one cell is
+/// split into the halves of its range (empty halves dropped; a node with one non-empty half takes that
+/// half's range). Returns the nodes (root first, children contiguous and after their parent; leaves with
+/// `start = 0` and `end` = their count) and each node's cell range.
+fn radix_tree(prefix: &[u32]) -> (Vec<Node>, Vec<(u32, u32)>) {
+    let cells = prefix.len() - 1;
+    let count = |c0: usize, c1: usize| (prefix[c1] - prefix[c0]) as usize;
+    let mut nodes = vec![Node::leaf(count(0, cells))];
+    let mut ranges = vec![(0_u32, cells as u32)];
+    let mut i = 0;
+    while i < nodes.len() {
+        let (mut c0, mut c1) = (ranges[i].0 as usize, ranges[i].1 as usize);
+        let m = count(c0, c1);
+        while m > LEAF_SIZE && c1 - c0 > 1 {
+            let mid = c0 + (c1 - c0) / 2;
+            let (l, r) = (count(c0, mid), count(mid, c1));
+            if l == 0 {
+                c0 = mid;
+            } else if r == 0 {
+                c1 = mid;
+            } else {
+                nodes[i].first_child = nodes.len() as u32;
+                nodes[i].children = 2;
+                nodes.push(Node::leaf(l));
+                nodes.push(Node::leaf(r));
+                ranges.push((c0 as u32, mid as u32));
+                ranges.push((mid as u32, c1 as u32));
+                break;
+            }
+        }
+        ranges[i] = (c0 as u32, c1 as u32);
+        i += 1;
+    }
+    (nodes, ranges)
+}
+
+/// Give the leaves among `nodes[first..]` consecutive padded ranges of tree positions from `base`.
+/// Returns the end of the last range.
+fn place_leaves(nodes: &mut [Node], base: usize) -> usize {
+    let mut next = base;
+    for nd in nodes.iter_mut().filter(|nd| nd.children == 0) {
+        let m = nd.count();
+        nd.start = next as u32;
+        nd.end = (next + m) as u32;
+        next += padded(m);
+    }
+    next
+}
+
+/// Exclusive prefix sums of `counts` (length + 1).
+fn prefix_sums(counts: &[u32]) -> Vec<u32> {
+    let mut p = Vec::with_capacity(counts.len() + 1);
+    let mut acc = 0_u32;
+    p.push(0);
+    for &c in counts {
+        acc += c;
+        p.push(acc);
+    }
+    p
+}
+
+/// A raw pointer that tasks writing disjoint positions of one buffer may share.
+#[derive(Clone, Copy)]
+struct SharedMut<T>(*mut T);
+// SAFETY: only used by the scatter, whose tasks write pairwise disjoint positions (see there).
+unsafe impl<T> Send for SharedMut<T> {}
+// SAFETY: as above.
+unsafe impl<T> Sync for SharedMut<T> {}
+
+impl<T> SharedMut<T> {
+    /// # Safety
+    /// `i` is in bounds and no other thread accesses position `i` meanwhile.
+    #[inline(always)]
+    unsafe fn write(self, i: usize, v: T) {
+        unsafe { self.0.add(i).write(v) };
+    }
+}
+
+/// Points per task of the parallel scan.
+const SCAN_CHUNK: usize = 32_768;
+
+/// What [`scan`] finds: the bounds of the finite points, their count, the first non-finite input index.
+struct Scan {
     lo: [f32; 3],
     hi: [f32; 3],
-    depth: usize,
-) -> Vec<Node> {
-    let n = pts.len();
-    let leaf = Node {
-        lo,
-        hi,
-        start: offset as u32,
-        end: (offset + n) as u32,
-        left: 0,
-        right: 0,
-        max_d: f32::INFINITY,
-        // The partition is stable, so a bucket holds its points in input order and the first maximum
-        // inside it is the one with the lowest input index.
-        max_pos: offset as u32,
-    };
-    let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-    let axis = if ext[0] >= ext[1] && ext[0] >= ext[2] {
-        0
-    } else if ext[1] >= ext[2] {
-        1
-    } else {
-        2
-    };
-    if n <= LEAF_SIZE || depth >= MAX_DEPTH || ext[axis] <= 0.0 {
-        return vec![leaf];
-    }
-    let mid = lo[axis] + 0.5 * ext[axis];
-    let m = stable_partition(pts, scratch, axis, mid);
-    if m == 0 || m == n {
-        return vec![leaf];
-    }
-    let (pl, pr) = pts.split_at_mut(m);
-    let (sl, sr) = scratch.split_at_mut(m);
-    let mut go_left = move || {
-        let (l, h) = bounds(pl);
-        build_subtree(pl, sl, offset, l, h, depth + 1)
-    };
-    let mut go_right = move || {
-        let (l, h) = bounds(pr);
-        build_subtree(pr, sr, offset + m, l, h, depth + 1)
-    };
-    let (left, right) = if n > PARALLEL_BUILD {
-        rayon::join(go_left, go_right)
-    } else {
-        (go_left(), go_right())
-    };
-    // Concatenate: root, left subtree (from index 1), right subtree, shifting child indices.
-    let mut nodes = Vec::with_capacity(1 + left.len() + right.len());
-    nodes.push(Node {
-        left: 1,
-        right: 1 + left.len() as u32,
-        ..leaf
-    });
-    for (shift, part) in [(1_u32, left), (0, right)] {
-        let shift = if shift == 1 { 1 } else { nodes.len() as u32 };
-        nodes.extend(part.into_iter().map(|mut nd| {
-            if nd.left != 0 {
-                nd.left += shift;
-                nd.right += shift;
+    valid: usize,
+    first_bad: Option<usize>,
+}
+
+/// Bounds and count of the finite points, and the first non-finite input index (if any).
+fn scan(points: &[f32]) -> Scan {
+    let per: Vec<Scan> = points
+        .par_chunks(3 * SCAN_CHUNK)
+        .enumerate()
+        .map(|(c, chunk)| {
+            let mut s = Scan {
+                lo: [f32::INFINITY; 3],
+                hi: [f32::NEG_INFINITY; 3],
+                valid: 0,
+                first_bad: None,
+            };
+            for (i, p) in chunk.chunks_exact(3).enumerate() {
+                if p[0].is_finite() && p[1].is_finite() && p[2].is_finite() {
+                    for a in 0..3 {
+                        s.lo[a] = s.lo[a].min(p[a]);
+                        s.hi[a] = s.hi[a].max(p[a]);
+                    }
+                    s.valid += 1;
+                } else if s.first_bad.is_none() {
+                    s.first_bad = Some(c * SCAN_CHUNK + i);
+                }
             }
-            nd
-        }));
+            s
+        })
+        .collect();
+    let mut out = Scan {
+        lo: [f32::INFINITY; 3],
+        hi: [f32::NEG_INFINITY; 3],
+        valid: 0,
+        first_bad: None,
+    };
+    for s in per {
+        for a in 0..3 {
+            out.lo[a] = out.lo[a].min(s.lo[a]);
+            out.hi[a] = out.hi[a].max(s.hi[a]);
+        }
+        out.valid += s.valid;
+        out.first_bad = out.first_bad.or(s.first_bad);
     }
-    nodes
+    out
 }
 
 impl BucketTree {
-    fn build(s: &Soa) -> Self {
-        let n = s.xs.len();
-        // Packed points (x, y, z, Soa position as bits): partitioning moves 16-byte records through
-        // contiguous memory instead of chasing an index array.
-        let mut pts: Vec<[f32; 4]> = (0..n)
-            .map(|j| [s.xs[j], s.ys[j], s.zs[j], f32::from_bits(j as u32)])
+    /// Build over the finite points of `points` (`3·N`, interleaved) whose bounds are `lo..hi` (from
+    /// [`scan`]); `start` is the input index of the first sample (finite).
+    fn build(points: &[f32], lo: [f32; 3], hi: [f32; 3], start: usize) -> Self {
+        let n = points.len() / 3;
+        let grid = Grid::new(lo, hi, TOP_BITS);
+        let cells = grid.cells();
+        // Pass 1, one task per thread: the cell of every point (u32::MAX when not finite) and a histogram.
+        let chunk = n.div_ceil(rayon::current_num_threads().max(1)).max(1);
+        let mut codes = vec![0_u32; n];
+        let hists: Vec<Vec<u32>> = codes
+            .par_chunks_mut(chunk)
+            .zip(points.par_chunks(3 * chunk))
+            .map(|(code, pts)| {
+                let mut h = vec![0_u32; cells];
+                for (c, p) in code.iter_mut().zip(pts.chunks_exact(3)) {
+                    if p[0].is_finite() && p[1].is_finite() && p[2].is_finite() {
+                        let cell = grid.cell(p[0], p[1], p[2]);
+                        h[cell as usize] += 1;
+                        *c = cell;
+                    } else {
+                        *c = u32::MAX;
+                    }
+                }
+                h
+            })
             .collect();
-        let mut scratch = vec![[0.0_f32; 4]; n];
-        let (lo, hi) = bounds(&pts);
-        let nodes = pool::install(|| build_subtree(&mut pts, &mut scratch, 0, lo, hi, 0));
-        BucketTree {
-            xs: pts.iter().map(|p| p[0]).collect(),
-            ys: pts.iter().map(|p| p[1]).collect(),
-            zs: pts.iter().map(|p| p[2]).collect(),
-            dist: vec![f32::INFINITY; n],
-            order: pts.iter().map(|p| p[3].to_bits()).collect(),
-            nodes,
+        let mut total = hists[0].clone();
+        for h in &hists[1..] {
+            for (t, &c) in total.iter_mut().zip(h) {
+                *t += c;
+            }
         }
+        let prefix = prefix_sums(&total);
+        let (mut nodes, ranges) = radix_tree(&prefix);
+        let len = place_leaves(&mut nodes, 0);
+        // Leaf of every occupied cell, and each task's first position per leaf: the leaf's start plus the
+        // points of earlier tasks in it (so the scatter is stable across tasks too).
+        let mut cell_leaf = vec![0_u32; cells];
+        let leaves: Vec<usize> = (0..nodes.len())
+            .filter(|&i| nodes[i].children == 0)
+            .collect();
+        for &l in &leaves {
+            let (c0, c1) = ranges[l];
+            cell_leaf[c0 as usize..c1 as usize].fill(l as u32);
+        }
+        let mut cursors: Vec<Vec<u32>> = Vec::with_capacity(hists.len());
+        let mut next: Vec<u32> = nodes.iter().map(|nd| nd.start).collect();
+        for h in &hists {
+            cursors.push(next.clone());
+            for &l in &leaves {
+                let (c0, c1) = ranges[l];
+                next[l] += h[c0 as usize..c1 as usize].iter().sum::<u32>();
+            }
+        }
+        drop(hists);
+        // Pass 2: scatter into tree order (padding: points at infinity, no input index).
+        let mut xs = vec![f32::INFINITY; len];
+        let mut ys = vec![f32::INFINITY; len];
+        let mut zs = vec![f32::INFINITY; len];
+        let mut order = vec![u32::MAX; len];
+        let out = (
+            SharedMut(xs.as_mut_ptr()),
+            SharedMut(ys.as_mut_ptr()),
+            SharedMut(zs.as_mut_ptr()),
+            SharedMut(order.as_mut_ptr()),
+        );
+        codes
+            .par_chunks(chunk)
+            .zip(points.par_chunks(3 * chunk))
+            .zip(cursors.par_iter_mut())
+            .enumerate()
+            .for_each(|(t, ((code, pts), cur))| {
+                let (ox, oy, oz, oo) = out;
+                for (i, (&cell, p)) in code.iter().zip(pts.chunks_exact(3)).enumerate() {
+                    if cell == u32::MAX {
+                        continue;
+                    }
+                    let l = cell_leaf[cell as usize] as usize;
+                    let pos = cur[l] as usize;
+                    cur[l] += 1;
+                    // SAFETY: `pos` lies in this task's own share of leaf `l`'s real range (the cursors
+                    // start each task after the points of earlier tasks and advance once per point of
+                    // this task in the leaf), so no two tasks write one position, and `pos < len`.
+                    unsafe {
+                        ox.write(pos, p[0]);
+                        oy.write(pos, p[1]);
+                        oz.write(pos, p[2]);
+                        oo.write(pos, (t * chunk + i) as u32);
+                    }
+                }
+            });
+        drop(codes);
+        let mut tree = BucketTree {
+            xs,
+            ys,
+            zs,
+            dist: Vec::new(),
+            order,
+            boxes: Vec::new(),
+            links: Vec::new(),
+            dirty: Vec::new(),
+            start_pos: 0,
+        };
+        let mut todo: Vec<(usize, usize)> = leaves.into_iter().map(|l| (l, 0)).collect();
+        while let Some((l, level)) = todo.pop() {
+            if nodes[l].count() > OVERFULL * LEAF_SIZE && level < MAX_LEVELS {
+                let new = tree.subdivide(&mut nodes, l);
+                todo.extend(new.into_iter().map(|c| (c, level + 1)));
+            }
+        }
+        tree.finish(&mut nodes, start);
+        tree
     }
 
-    /// Lower bound of the squared distance from `p` to node `id`'s box, in f64.
-    #[inline]
-    fn box_dist2(&self, id: usize, p: [f32; 3]) -> f64 {
-        let nd = &self.nodes[id];
-        let mut acc = 0.0_f64;
-        for a in 0..3 {
-            let v = f64::from(p[a]);
-            let g = (f64::from(nd.lo[a]) - v)
-                .max(v - f64::from(nd.hi[a]))
-                .max(0.0);
-            acc += g * g;
+    /// Sort leaf `l`'s points by a finer grid over their own box into new leaves (placed after the
+    /// current arrays) and turn `l` into their parent. Returns the new leaves (none when the points
+    /// cannot be separated: all in one cell).
+    fn subdivide(&mut self, nodes: &mut Vec<Node>, l: usize) -> Vec<usize> {
+        let (a, b) = (nodes[l].start as usize, nodes[l].end as usize);
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        for j in a..b {
+            for (ax, v) in [self.xs[j], self.ys[j], self.zs[j]].into_iter().enumerate() {
+                lo[ax] = lo[ax].min(v);
+                hi[ax] = hi[ax].max(v);
+            }
         }
-        acc
+        let grid = Grid::new(lo, hi, NESTED_BITS);
+        let codes: Vec<u32> = (a..b)
+            .map(|j| grid.cell(self.xs[j], self.ys[j], self.zs[j]))
+            .collect();
+        let mut hist = vec![0_u32; grid.cells()];
+        for &c in &codes {
+            hist[c as usize] += 1;
+        }
+        let (mut local, ranges) = radix_tree(&prefix_sums(&hist));
+        if local[0].children == 0 {
+            return Vec::new();
+        }
+        let base = self.xs.len();
+        let len = place_leaves(&mut local, base);
+        self.xs.resize(len, f32::INFINITY);
+        self.ys.resize(len, f32::INFINITY);
+        self.zs.resize(len, f32::INFINITY);
+        self.order.resize(len, u32::MAX);
+        let mut cell_leaf = vec![0_u32; grid.cells()];
+        let mut cursor: Vec<u32> = local.iter().map(|nd| nd.start).collect();
+        for (i, nd) in local.iter().enumerate() {
+            if nd.children == 0 {
+                cell_leaf[ranges[i].0 as usize..ranges[i].1 as usize].fill(i as u32);
+            }
+        }
+        // Stable: the old range is read in order (input order) and left behind unused.
+        for (j, &c) in (a..b).zip(&codes) {
+            let li = cell_leaf[c as usize] as usize;
+            let pos = cursor[li] as usize;
+            cursor[li] += 1;
+            self.xs[pos] = self.xs[j];
+            self.ys[pos] = self.ys[j];
+            self.zs[pos] = self.zs[j];
+            self.order[pos] = self.order[j];
+        }
+        // Splice: local node 0 becomes node `l`, local node i ≥ 1 becomes node `first + i − 1`.
+        let first = nodes.len();
+        let map = |i: u32| {
+            if i == 0 {
+                l as u32
+            } else {
+                (first - 1) as u32 + i
+            }
+        };
+        let mut new_leaves = Vec::new();
+        for (i, mut nd) in local.into_iter().enumerate() {
+            if nd.children > 0 {
+                nd.first_child = map(nd.first_child);
+            } else {
+                new_leaves.push(map(i as u32) as usize);
+            }
+            if i == 0 {
+                nodes[l] = nd;
+            } else {
+                nodes.push(nd);
+            }
+        }
+        new_leaves
     }
 
-    fn visit(&mut self, id: usize, p: [f32; 3]) {
-        let max_d = self.nodes[id].max_d;
-        if self.box_dist2(id, p) * (1.0 - BOX_MARGIN) >= f64::from(max_d) {
-            return; // no point of this node can get a smaller d from p
+    /// Tight boxes (leaves from their points, parents as the union of their children), the sampling
+    /// arrays, and the initial distances (+inf for points, 0 for padding).
+    fn finish(&mut self, nodes: &mut [Node], start: usize) {
+        self.dist = vec![0.0; self.xs.len()];
+        for i in (0..nodes.len()).rev() {
+            let nd = nodes[i];
+            let mut lo = [f32::INFINITY; 3];
+            let mut hi = [f32::NEG_INFINITY; 3];
+            if nd.children == 0 {
+                let (a, b) = (nd.start as usize, nd.end as usize);
+                for (ax, vals) in [&self.xs[a..b], &self.ys[a..b], &self.zs[a..b]]
+                    .into_iter()
+                    .enumerate()
+                {
+                    lo[ax] = vals.iter().copied().fold(f32::INFINITY, f32::min);
+                    hi[ax] = vals.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                }
+                self.dist[a..b].fill(f32::INFINITY);
+                if let Some(j) = self.order[a..b].iter().position(|&o| o as usize == start) {
+                    self.start_pos = a + j;
+                }
+            } else {
+                let c0 = nd.first_child as usize;
+                for c in &nodes[c0..c0 + nd.children as usize] {
+                    for ax in 0..3 {
+                        lo[ax] = lo[ax].min(c.lo[ax]);
+                        hi[ax] = hi[ax].max(c.hi[ax]);
+                    }
+                }
+            }
+            nodes[i].lo = lo;
+            nodes[i].hi = hi;
         }
-        let nd = self.nodes[id];
-        if nd.left == 0 {
-            let (a, b) = (nd.start as usize, nd.end as usize);
-            let bits = update_max(
-                &self.xs[a..b],
-                &self.ys[a..b],
-                &self.zs[a..b],
-                &mut self.dist[a..b],
-                p,
-            );
-            let pos = a + first_with_bits(&self.dist[a..b], bits);
-            self.nodes[id].max_d = f32::from_bits(bits);
-            self.nodes[id].max_pos = pos as u32;
+        self.boxes = nodes
+            .iter()
+            .map(|nd| NodeBox {
+                lo: nd.lo,
+                max_d: f32::INFINITY,
+                hi: nd.hi,
+                _pad: 0.0,
+            })
+            .collect();
+        self.links = nodes
+            .iter()
+            .map(|nd| Link {
+                start: nd.start,
+                end: if nd.children == 0 {
+                    nd.start + padded(nd.count()) as u32
+                } else {
+                    nd.end
+                },
+                first_child: nd.first_child,
+                children: nd.children,
+                max_pos: nd.start,
+            })
+            .collect();
+        self.dirty = vec![false; nodes.len()];
+    }
+
+    /// Whether node `id`'s box is so far from `p` that none of its points can get a smaller `d` from it.
+    #[inline(always)]
+    fn skip(&self, id: usize, p: [f32; 3]) -> bool {
+        let b = &self.boxes[id];
+        let gap = |a: usize| (b.lo[a] - p[a]).max(p[a] - b.hi[a]).max(0.0);
+        let (gx, gy, gz) = (gap(0), gap(1), gap(2));
+        (gx * gx + gy * gy + gz * gz) * (1.0 - BOX_MARGIN) >= b.max_d
+    }
+
+    /// Leaf `id`: update `d` with the new sample `p` and the leaf's maximum; returns whether it changed.
+    #[inline(always)]
+    fn update_leaf<const BITS_MIN: bool>(&mut self, id: usize, p: [f32; 3]) -> bool {
+        let link = self.links[id];
+        let (a, b) = (link.start as usize, link.end as usize);
+        let bits = update_max_lanes::<BITS_MIN>(
+            &self.xs[a..b],
+            &self.ys[a..b],
+            &self.zs[a..b],
+            &mut self.dist[a..b],
+            p,
+        );
+        // Leaves hold their points in input order: the first maximum has the lowest input index.
+        let pos = (a + first_with_bits(&self.dist[a..b], bits)) as u32;
+        let changed = bits != self.boxes[id].max_d.to_bits() || pos != link.max_pos;
+        self.boxes[id].max_d = f32::from_bits(bits);
+        self.links[id].max_pos = pos;
+        changed
+    }
+
+    /// Internal node `id`: its maximum from its children's (ties to the lowest input index).
+    #[inline(always)]
+    fn reduce(&mut self, id: usize) -> bool {
+        let link = self.links[id];
+        let (c0, c1) = (
+            link.first_child as usize,
+            (link.first_child + link.children) as usize,
+        );
+        let mut best = (self.boxes[c0].max_d, self.links[c0].max_pos);
+        for c in c0 + 1..c1 {
+            let (d, pos) = (self.boxes[c].max_d, self.links[c].max_pos);
+            if d > best.0 || (d == best.0 && self.order[pos as usize] < self.order[best.1 as usize])
+            {
+                best = (d, pos);
+            }
+        }
+        let changed = best.0.to_bits() != self.boxes[id].max_d.to_bits() || best.1 != link.max_pos;
+        self.boxes[id].max_d = best.0;
+        self.links[id].max_pos = best.1;
+        changed
+    }
+
+    /// One FPS step: update every node that the new sample `p` can change, then the maxima on the way up.
+    ///
+    /// Depth-first with an explicit stack: the leaves within reach are updated and the internal nodes
+    /// passed through are listed in pre-order; walking that list backwards reaches every node after all
+    /// of its descendants, so each recomputes its maximum only when a child's changed.
+    #[inline(always)]
+    fn step<const BITS_MIN: bool>(
+        &mut self,
+        p: [f32; 3],
+        stack: &mut Vec<u32>,
+        passed: &mut Vec<u32>,
+    ) {
+        if self.skip(0, p) {
             return;
         }
-        self.visit(nd.left as usize, p);
-        self.visit(nd.right as usize, p);
-        let (l, r) = (self.nodes[nd.left as usize], self.nodes[nd.right as usize]);
-        let take_left = l.max_d > r.max_d
-            || (l.max_d == r.max_d
-                && self.order[l.max_pos as usize] < self.order[r.max_pos as usize]);
-        let best = if take_left { l } else { r };
-        self.nodes[id].max_d = best.max_d;
-        self.nodes[id].max_pos = best.max_pos;
+        stack.clear();
+        passed.clear();
+        stack.push(0);
+        while let Some(id) = stack.pop() {
+            let id = id as usize;
+            let link = self.links[id];
+            if link.children == 0 {
+                self.dirty[id] = self.update_leaf::<BITS_MIN>(id, p);
+                continue;
+            }
+            passed.push(id as u32);
+            for c in link.first_child..link.first_child + link.children {
+                if !self.skip(c as usize, p) {
+                    stack.push(c);
+                }
+            }
+        }
+        for &id in passed.iter().rev() {
+            let id = id as usize;
+            let link = self.links[id];
+            let kids = link.first_child as usize..(link.first_child + link.children) as usize;
+            if self.dirty[kids.clone()].iter().any(|&d| d) {
+                self.dirty[kids].fill(false);
+                self.dirty[id] = self.reduce(id);
+            }
+        }
+        self.dirty[0] = false;
     }
 
-    fn sample(mut self, k: usize, start: usize) -> Vec<u32> {
+    /// `k` samples, the first being the `start` given to [`BucketTree::build`]; input indices.
+    #[inline(always)]
+    fn sample_generic<const BITS_MIN: bool>(&mut self, k: usize) -> Vec<i64> {
         let mut out = Vec::with_capacity(k);
-        out.push(start as u32);
-        let pos0 = self
-            .order
-            .iter()
-            .position(|&o| o as usize == start)
-            .unwrap_or(0);
-        let mut p = [self.xs[pos0], self.ys[pos0], self.zs[pos0]];
-        for _ in 1..k {
-            self.visit(0, p);
-            let pos = self.nodes[0].max_pos as usize;
-            out.push(self.order[pos]);
-            p = [self.xs[pos], self.ys[pos], self.zs[pos]];
+        let mut stack = Vec::with_capacity(64);
+        let mut passed = Vec::with_capacity(self.links.len());
+        let mut pos = self.start_pos;
+        for i in 0..k {
+            out.push(i64::from(self.order[pos]));
+            if i + 1 == k {
+                break;
+            }
+            let p = [self.xs[pos], self.ys[pos], self.zs[pos]];
+            self.step::<BITS_MIN>(p, &mut stack, &mut passed);
+            pos = self.links[0].max_pos as usize;
         }
         out
     }
-}
 
-fn bounds(pts: &[[f32; 4]]) -> ([f32; 3], [f32; 3]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{
-            __m128, _mm_loadu_ps, _mm_max_ps, _mm_min_ps, _mm_set1_ps, _mm_storeu_ps,
-        };
-        // SAFETY: SSE is part of the x86-64 baseline; the loads read exactly one [f32; 4] record each and
-        // the stores write into local 4-float arrays.
-        unsafe {
-            let mut lo: __m128 = _mm_set1_ps(f32::INFINITY);
-            let mut hi: __m128 = _mm_set1_ps(f32::NEG_INFINITY);
-            for p in pts {
-                let v = _mm_loadu_ps(p.as_ptr());
-                lo = _mm_min_ps(lo, v);
-                hi = _mm_max_ps(hi, v);
+    /// [`BucketTree::sample_generic`] compiled for the current [`crate::isa::Level`] (the whole loop, so
+    /// the distance kernel inlines into the traversal).
+    fn sample(mut self, k: usize) -> Vec<i64> {
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2")]
+            fn avx512(t: &mut BucketTree, k: usize) -> Vec<i64> {
+                t.sample_generic::<false>(k)
             }
-            let (mut l, mut h) = ([0.0_f32; 4], [0.0_f32; 4]);
-            _mm_storeu_ps(l.as_mut_ptr(), lo);
-            _mm_storeu_ps(h.as_mut_ptr(), hi);
-            ([l[0], l[1], l[2]], [h[0], h[1], h[2]])
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
-        for p in pts {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a]);
-                hi[a] = hi[a].max(p[a]);
+            #[target_feature(enable = "avx2")]
+            fn avx2(t: &mut BucketTree, k: usize) -> Vec<i64> {
+                t.sample_generic::<true>(k)
+            }
+            match crate::isa::current() {
+                // SAFETY: `current()` never exceeds what the CPU supports.
+                crate::isa::Level::Avx512 => return unsafe { avx512(&mut self, k) },
+                // SAFETY: as above.
+                crate::isa::Level::Avx2 => return unsafe { avx2(&mut self, k) },
+                crate::isa::Level::Baseline => {}
             }
         }
-        (lo, hi)
+        self.sample_generic::<false>(k)
     }
-}
-
-/// Stable partition: the points with coordinate `axis` below `mid` first, each side keeping its order
-/// (so every bucket ends up in input order). Branch-free: each point is written to both sides' cursors and
-/// only one advances. Returns the count below `mid`.
-fn stable_partition(v: &mut [[f32; 4]], scratch: &mut [[f32; 4]], axis: usize, mid: f32) -> usize {
-    let n = v.len();
-    assert!(scratch.len() >= n, "scratch buffer too small");
-    let mut l = 0usize;
-    let mut r = 0usize;
-    for i in 0..n {
-        // SAFETY: l <= i < n and r <= i < n <= scratch.len() at every step (each of l and r advances at
-        // most once per iteration), so every index is in bounds.
-        unsafe {
-            let p = *v.get_unchecked(i);
-            let below = *p.get_unchecked(axis) < mid;
-            // Left side is compacted in place, the right side goes to the scratch buffer.
-            *v.get_unchecked_mut(l) = p;
-            *scratch.get_unchecked_mut(r) = p;
-            l += usize::from(below);
-            r += usize::from(!below);
-        }
-    }
-    v[l..].copy_from_slice(&scratch[..r]);
-    l
 }
 
 #[cfg(test)]
@@ -578,6 +1092,93 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn dense_cluster_next_to_a_far_outlier_is_subdivided_and_exact() {
+        // 6000 points in a 1 mm cube plus one point 1 km away: the top grid puts the cluster in one cell,
+        // which the nested grids split further.
+        let mut pts: Vec<f32> = cloud(6000, 11).iter().map(|v| v * 1e-3).collect();
+        pts.extend([1000.0, -1000.0, 500.0]);
+        let want = textbook(&pts, 700, 6000);
+        assert_eq!(
+            farthest_point_sampling(&pts, 700, 6000, Method::Bucket, false).unwrap(),
+            want
+        );
+        let s = scan(&pts);
+        assert_eq!(s.valid, 6001);
+        let tree = BucketTree::build(&pts, s.lo, s.hi, 0);
+        let biggest = tree
+            .links
+            .iter()
+            .filter(|l| l.children == 0)
+            .map(|l| l.end - l.start)
+            .max()
+            .unwrap();
+        assert!(
+            (biggest as usize) <= OVERFULL * LEAF_SIZE + LANES,
+            "largest leaf {biggest}"
+        );
+    }
+
+    #[test]
+    fn identical_and_flat_clouds() {
+        // All points equal: every d is 0 after the first sample, and ties go to the lowest index (textbook
+        // FPS then picks index 0 again and again).
+        let same: Vec<f32> = (0..2000).flat_map(|_| [0.25_f32, -1.0, 3.0]).collect();
+        let want: Vec<i64> = std::iter::once(7)
+            .chain(std::iter::repeat_n(0, 9))
+            .collect();
+        assert_eq!(textbook(&same, 10, 7), want);
+        assert_eq!(
+            farthest_point_sampling(&same, 10, 7, Method::Bucket, false).unwrap(),
+            want
+        );
+        // A plane (one flat axis) and a line (two flat axes).
+        let plane: Vec<f32> = cloud(3000, 4)
+            .chunks_exact(3)
+            .flat_map(|p| [p[0], p[1], 0.5])
+            .collect();
+        let line: Vec<f32> = cloud(3000, 5)
+            .chunks_exact(3)
+            .flat_map(|p| [1.0, p[1], 2.0])
+            .collect();
+        for pts in [plane, line] {
+            assert_eq!(
+                farthest_point_sampling(&pts, 400, 3, Method::Bucket, false).unwrap(),
+                textbook(&pts, 400, 3)
+            );
+        }
+    }
+
+    #[test]
+    fn every_leaf_is_padded_and_holds_its_points_in_input_order() {
+        let pts = cloud(20_000, 21);
+        let s = scan(&pts);
+        let tree = BucketTree::build(&pts, s.lo, s.hi, 0);
+        let mut seen = vec![false; 20_000];
+        for l in tree.links.iter().filter(|l| l.children == 0) {
+            let (a, b) = (l.start as usize, l.end as usize);
+            assert_eq!((b - a) % LANES, 0);
+            let real: Vec<u32> = tree.order[a..b]
+                .iter()
+                .copied()
+                .filter(|&o| o != u32::MAX)
+                .collect();
+            assert!(
+                real.windows(2).all(|w| w[0] < w[1]),
+                "leaf not in input order"
+            );
+            assert!(tree.order[a..b]
+                .iter()
+                .skip(real.len())
+                .all(|&o| o == u32::MAX));
+            for &o in &real {
+                assert!(!seen[o as usize]);
+                seen[o as usize] = true;
+            }
+        }
+        assert!(seen.iter().all(|&s| s), "every point in exactly one leaf");
     }
 
     #[test]

@@ -2,6 +2,7 @@
 //! voxel downsampling. The kernels are pure Rust (`cargo test` needs no Python); the Python binding
 //! lives in `py.rs` behind the `python` feature and is imported as `metadp_deploy._pointproc`.
 
+pub mod alloc;
 pub mod crop;
 pub mod depth;
 pub mod error;

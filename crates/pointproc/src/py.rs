@@ -14,6 +14,10 @@ use crate::fps::{self, Method};
 use crate::geometry::{Aabb, Intrinsics, Pose};
 use crate::{crop, pool, voxel};
 
+/// The extension's allocator: large freed buffers are kept for the next call (see `alloc.rs`).
+#[global_allocator]
+static ALLOCATOR: crate::alloc::ReuseAlloc = crate::alloc::ReuseAlloc::new();
+
 impl From<Error> for PyErr {
     fn from(e: Error) -> PyErr {
         match e {
