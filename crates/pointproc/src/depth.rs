@@ -5,6 +5,8 @@
 //! `a(u) · z + b(v) · z + t`, with `a(u) = R[:,0] · (u − cx)/fx` cached per column and
 //! `b(v) = R[:,1] · ŷ + R[:,2] − R[:,0] · s·ŷ/fx` per row, so each pixel costs three fused terms.
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
@@ -243,6 +245,14 @@ crate::isa::multiversion!(fn mask_rows = mask_rows_generic(
     filter: &Filter,
     rows: Rows,
 ) -> (Vec<u64>, usize));
+crate::isa::multiversion!(fn world_row = row_world_generic(
+    frame: &DepthFrame<'_>,
+    rays: &Rays,
+    v: usize,
+    filter: &Filter,
+    z: &mut [f32],
+    out: &mut [f32],
+) -> ());
 crate::isa::multiversion!(fn organized_rows = organized_rows_generic(
     frame: &DepthFrame<'_>,
     rays: &Rays,
@@ -250,6 +260,18 @@ crate::isa::multiversion!(fn organized_rows = organized_rows_generic(
     first_row: usize,
     chunk: &mut [f32],
 ) -> ());
+
+#[inline(always)]
+fn row_world_generic(
+    frame: &DepthFrame<'_>,
+    rays: &Rays,
+    v: usize,
+    filter: &Filter,
+    z: &mut [f32],
+    out: &mut [f32],
+) {
+    row_world(frame, rays, v, filter, z, out);
+}
 
 #[inline(always)]
 fn organized_rows_generic(
@@ -354,40 +376,47 @@ fn mask_rows_generic(
 }
 
 /// Second pass: the world point of every kept pixel, by the same arithmetic as the first pass and the
-/// organized map, written into the chunk's exact slice of the output. Cost proportional to kept points.
+/// organized map, written into the chunk's exact slice of the output. Each row is computed whole into a
+/// scratch row (vectorised, as the organized map is), then its kept pixels are copied out by the mask.
+/// Returns the number of points written (the mask's count; panics past the end of `points`/`pixels`).
 fn write_rows(
     frame: &DepthFrame<'_>,
     rays: &Rays,
     rows: Rows,
     masks: &[u64],
-    points: &mut [f32],
-    pixels: &mut [i64],
-) {
+    points: &mut [MaybeUninit<f32>],
+    pixels: &mut [MaybeUninit<i64>],
+) -> usize {
     let w = frame.width;
     let words = w.div_ceil(64);
-    let [tx, ty, tz] = rays.t;
-    let scale = frame.depth_scale as f32;
+    let unfiltered = Filter {
+        min_depth: f32::NEG_INFINITY,
+        max_depth: f32::INFINITY,
+        bbox: None,
+    };
+    let mut z = vec![0.0_f32; w];
+    let mut row = vec![0.0_f32; 3 * w];
     let mut n = 0usize;
     for (r, v) in rows.enumerate() {
-        let (bx, by, bz) = (rays.bx[v], rays.by[v], rays.bz[v]);
-        for j in 0..words {
-            let mut word = masks[r * words + j];
+        let row_masks = &masks[r * words..(r + 1) * words];
+        if row_masks.iter().all(|&m| m == 0) {
+            continue;
+        }
+        world_row(frame, rays, v, &unfiltered, &mut z, &mut row);
+        for (j, &mask) in row_masks.iter().enumerate() {
+            let mut word = mask;
             while word != 0 {
                 let u = j * 64 + word.trailing_zeros() as usize;
                 word &= word - 1;
-                let zi = match frame.depth {
-                    DepthImage::U16(d) => f32::from(d[v * w + u]) * scale,
-                    DepthImage::F32(d) => d[v * w + u],
-                };
-                let p = &mut points[3 * n..3 * n + 3];
-                p[0] = (rays.ax[u] + bx) * zi + tx;
-                p[1] = (rays.ay[u] + by) * zi + ty;
-                p[2] = (rays.az[u] + bz) * zi + tz;
-                pixels[n] = (v * w + u) as i64;
+                for a in 0..3 {
+                    points[3 * n + a].write(row[3 * u + a]);
+                }
+                pixels[n].write((v * w + u) as i64);
                 n += 1;
             }
         }
     }
+    n
 }
 
 /// A compact cloud: `points` (`3·N`, xyz interleaved), `pixels` (flat `v·W + u`), `cameras` (frame index).
@@ -420,14 +449,13 @@ pub fn compact(frames: &[DepthFrame<'_>], filter: &Filter) -> Compact {
             .map(|(i, rows)| mask_rows(&frames[*i], &rays[*i], filter, rows.clone()))
             .collect();
         let total: usize = masks.iter().map(|m| m.1).sum();
-        let mut out = Compact {
-            points: vec![0.0; 3 * total],
-            pixels: vec![0; total],
-            cameras: vec![0; total],
-        };
-        let mut p_rest: &mut [f32] = &mut out.points;
-        let mut i_rest: &mut [i64] = &mut out.pixels;
-        let mut c_rest: &mut [i32] = &mut out.cameras;
+        // The outputs are written once each, element by element, so they are not zeroed first.
+        let mut points: Vec<f32> = Vec::with_capacity(3 * total);
+        let mut pixels: Vec<i64> = Vec::with_capacity(total);
+        let mut cameras: Vec<i32> = Vec::with_capacity(total);
+        let mut p_rest = &mut points.spare_capacity_mut()[..3 * total];
+        let mut i_rest = &mut pixels.spare_capacity_mut()[..total];
+        let mut c_rest = &mut cameras.spare_capacity_mut()[..total];
         let mut jobs = Vec::with_capacity(tasks.len());
         for ((mask, count), (cam, rows)) in masks.iter().zip(&tasks) {
             let count = *count;
@@ -441,10 +469,24 @@ pub fn compact(frames: &[DepthFrame<'_>], filter: &Filter) -> Compact {
         }
         jobs.into_par_iter()
             .for_each(|(cam, rows, mask, p, ix, c)| {
-                write_rows(&frames[cam], &rays[cam], rows, mask, p, ix);
-                c.fill(cam as i32);
+                let written = write_rows(&frames[cam], &rays[cam], rows, mask, p, ix);
+                assert_eq!(written, c.len(), "mask count and written points disagree");
+                for v in c.iter_mut() {
+                    v.write(cam as i32);
+                }
             });
-        out
+        // SAFETY: the slices handed to the jobs tile the first `3·total` / `total` elements exactly, and each
+        // job wrote every element of its slices (the assert above: as many points as its mask count).
+        unsafe {
+            points.set_len(3 * total);
+            pixels.set_len(total);
+            cameras.set_len(total);
+        }
+        Compact {
+            points,
+            pixels,
+            cameras,
+        }
     })
 }
 
