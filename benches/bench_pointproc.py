@@ -147,20 +147,38 @@ def bench_depth(rows: list[list[str]], quick: bool) -> None:
 
 
 def bench_pipeline(rows: list[list[str]], quick: bool) -> None:
+    """Four 256² cameras → merged crop → FPS 4096, by stage, with pointproc's buffer reuse on and off."""
     frames = []
     for seed in range(4):
         depth, k, t = scene_depth(256, 256, seed)
         frames.append(pc.CameraFrame(depth, k, t, 0.001))
     box = (np.array([-0.6, -0.6, -0.01]), np.array([0.6, 0.6, 0.4]))
+    cloud = pc.merge_frames(frames, box=box)
+    n = len(cloud)
 
     def run() -> np.ndarray:
-        cloud = pc.merge_frames(frames, box=box)
-        return pc.farthest_point_sampling(cloud.points, 4096)
+        merged = pc.merge_frames(frames, box=box)
+        return pc.farthest_point_sampling(merged.points, 4096)
 
-    n = len(pc.merge_frames(frames, box=box))
-    t_pp = median_ms(run, 15 if quick else 51)
+    rep = 15 if quick else 51
+    times: dict[bool, tuple[float, float, float]] = {}
+    for reuse in (True, False):
+        pc.set_buffer_reuse(reuse)
+        t_merge = median_ms(lambda: pc.merge_frames(frames, box=box), rep)
+        t_fps = median_ms(lambda: pc.farthest_point_sampling(cloud.points, 4096), rep)
+        times[reuse] = (t_merge, t_fps, median_ms(run, rep))
+    pc.set_buffer_reuse(True)
+    (m_on, f_on, p_on), (m_off, f_off, p_off) = times[True], times[False]
     rows.append(
-        [f"4 × 256² cameras → merged crop ({n} pts) → FPS 4096", f"{t_pp:.2f}", "–", "–", "–", "–", "–"]
+        [
+            f"4 × 256² cameras → merged crop ({n} pts) → FPS 4096 (merge + FPS)",
+            f"{p_on:.2f} ({m_on:.2f} + {f_on:.2f})",
+            f"no buffer reuse {p_off:.2f} ({m_off:.2f} + {f_off:.2f})",
+            "–",
+            "–",
+            "–",
+            "–",
+        ]
     )
 
 

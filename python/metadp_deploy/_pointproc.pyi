@@ -10,6 +10,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "__version__",
+    "buffer_reuse",
     "crop_box",
     "depth_to_points_compact",
     "depth_to_points_organized",
@@ -18,6 +19,7 @@ __all__ = [
     "fps_kernel",
     "get_num_threads",
     "merge_frames",
+    "set_buffer_reuse",
     "set_max_kernel",
     "set_num_threads",
     "voxel_downsample",
@@ -85,6 +87,12 @@ def set_num_threads(n: int) -> None:
 
 def get_num_threads() -> int:
     """Size of the private thread pool."""
+
+def set_buffer_reuse(on: bool) -> None:
+    """Keep large freed buffers for reuse (default) or return them to the system at once."""
+
+def buffer_reuse() -> tuple[bool, int]:
+    """(reuse on, bytes parked for reuse now)."""
 
 def fps_kernel() -> str:
     """The kernel level in use: ``"avx512"``, ``"avx2"`` or ``"baseline"``."""

@@ -36,6 +36,7 @@ __all__ = [
     "farthest_point_sampling_batched",
     "get_num_threads",
     "merge_frames",
+    "set_buffer_reuse",
     "set_num_threads",
     "voxel_downsample",
 ]
@@ -465,3 +466,17 @@ def set_num_threads(n: int | None) -> None:
 def get_num_threads() -> int:
     """The current size of pointproc's thread pool."""
     return int(_pointproc.get_num_threads())
+
+
+def set_buffer_reuse(on: bool) -> None:
+    """Keep pointproc's large freed buffers (≥ 256 KiB) for its next calls (default: on).
+
+    The native kernels allocate a few large buffers per call (an FPS over 180k points builds about 9 MB of
+    tree; a merged 4-camera cloud returns about 4 MB). Freshly mapped memory costs a page fault per 4 KiB
+    touched, which on some virtual machines was over half of the 4-camera pipeline's time; with reuse on,
+    freed blocks are parked (up to 512 MiB, typically a few tens of MB) and the next calls are fault-free.
+    Turn it off to hand freed memory straight back to the system (the parked blocks are released at once).
+    """
+    if not isinstance(on, bool):
+        raise TypeError(f"on: expected a bool, got {type(on).__name__}")
+    _pointproc.set_buffer_reuse(on)

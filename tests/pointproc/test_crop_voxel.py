@@ -69,6 +69,27 @@ def test_thread_pool_size_does_not_change_results(rng: np.random.Generator) -> N
         pc.set_num_threads(-1)
 
 
+def test_buffer_reuse_parks_large_blocks_and_never_changes_results(rng: np.random.Generator) -> None:
+    pts = rng.uniform(-1, 1, (60_000, 3)).astype(np.float32)  # ~3 MB of FPS tree buffers
+    want = pc.farthest_point_sampling(pts, 300, method="vanilla")
+    try:
+        pc.set_buffer_reuse(True)
+        first = pc.farthest_point_sampling(pts, 300)
+        on, parked = _pointproc.buffer_reuse()
+        assert on and parked >= 4 * 256 * 1024  # the tree's arrays were parked after the call
+        again = pc.farthest_point_sampling(pts, 300)  # served from the parked blocks
+        pc.set_buffer_reuse(False)
+        assert _pointproc.buffer_reuse() == (False, 0)  # parked blocks handed back at once
+        off = pc.farthest_point_sampling(pts, 300)
+        assert _pointproc.buffer_reuse() == (False, 0)
+    finally:
+        pc.set_buffer_reuse(True)
+    for r in (first, again, off):
+        np.testing.assert_array_equal(r, want)
+    with pytest.raises(TypeError, match="on: expected a bool"):
+        pc.set_buffer_reuse(1)  # type: ignore[arg-type]
+
+
 def test_native_module_rejects_bad_layouts_without_crashing() -> None:
     # Called directly (bypassing the facade), the binding still validates instead of panicking.
     k = np.eye(3)

@@ -119,9 +119,9 @@ def test_connect_read_state_and_stream_at_125hz(emu: UREmulator, robot: UR3) -> 
 
 
 def test_a_target_stored_after_a_frame_is_never_overtaken(emu: UREmulator, robot: UR3) -> None:
-    """wait_state() returns only after that frame's message went out: a target stored in reply is the one the
-    next frame sends, however fast the caller replies (a reply that overtook the pending target left it unsent,
-    and the next step then implied a jump of two periods: a UR speed refusal mid-motion)."""
+    """wait_state() returns only after that frame's message went out: a target stored in reply is the one
+    the next frame sends, however fast the caller replies (a reply that overtook the pending target left it
+    unsent, and the next step then implied a jump of two periods: a UR speed refusal mid-motion)."""
     q0 = robot.read_state().q.copy()
     step = np.array([1.0, 0.5, 0.5, 1.0, 1.0, 1.0]) * 1e-4
     target = q0

@@ -15,7 +15,7 @@
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::ptr;
-use std::sync::atomic::{AtomicPtr, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicPtr, AtomicUsize, Ordering};
 
 /// Smallest block kept for reuse (smaller ones come from the system allocator's own free lists).
 pub const MIN_CACHED: usize = 256 * 1024;
@@ -33,6 +33,7 @@ const CLASSES: usize = (MAX_BLOCK / MIN_CACHED).trailing_zeros() as usize + 1;
 pub struct ReuseAlloc {
     slots: [[AtomicPtr<u8>; SLOTS]; CLASSES],
     parked: AtomicUsize,
+    enabled: AtomicBool,
 }
 
 impl ReuseAlloc {
@@ -42,7 +43,34 @@ impl ReuseAlloc {
         ReuseAlloc {
             slots: [const { [const { AtomicPtr::new(ptr::null_mut()) }; SLOTS] }; CLASSES],
             parked: AtomicUsize::new(0),
+            enabled: AtomicBool::new(true),
         }
+    }
+
+    /// Turn reuse on or off. Off: every block goes back to the system allocator when freed (and the
+    /// parked ones when next asked for), for benchmarks that compare both and for callers that want freed
+    /// memory returned to the OS at once.
+    pub fn set_enabled(&self, on: bool) {
+        self.enabled.store(on, Ordering::Relaxed);
+        if !on {
+            for class in 0..CLASSES {
+                let block = MIN_CACHED << class;
+                loop {
+                    let p = self.take(class, block);
+                    if p.is_null() {
+                        break;
+                    }
+                    // SAFETY: a parked block of this class was allocated by the system allocator with
+                    // `block_layout(block)` and is owned by nobody else once taken.
+                    unsafe { System.dealloc(p, block_layout(block)) };
+                }
+            }
+        }
+    }
+
+    /// Whether reuse is on.
+    pub fn enabled(&self) -> bool {
+        self.enabled.load(Ordering::Relaxed)
     }
 
     /// Bytes currently parked for reuse.
@@ -72,6 +100,9 @@ impl ReuseAlloc {
     }
 
     fn park(&self, class: usize, block: usize, p: *mut u8) -> bool {
+        if !self.enabled.load(Ordering::Relaxed) {
+            return false;
+        }
         if self.parked.fetch_add(block, Ordering::Relaxed) + block > MAX_CACHED {
             self.parked.fetch_sub(block, Ordering::Relaxed);
             return false;
@@ -202,6 +233,27 @@ mod tests {
             let s = a.alloc(small);
             a.dealloc(s, small);
             assert_eq!(a.parked_bytes(), 512 * 1024);
+        }
+    }
+
+    #[test]
+    fn switching_reuse_off_releases_the_parked_blocks() {
+        let a = ReuseAlloc::new();
+        let l = Layout::from_size_align(MIN_CACHED, 8).unwrap();
+        unsafe {
+            let p = a.alloc(l);
+            a.dealloc(p, l);
+            assert_eq!(a.parked_bytes(), MIN_CACHED);
+            a.set_enabled(false);
+            assert!(!a.enabled());
+            assert_eq!(a.parked_bytes(), 0);
+            let q = a.alloc(l);
+            a.dealloc(q, l);
+            assert_eq!(a.parked_bytes(), 0);
+            a.set_enabled(true);
+            let r = a.alloc(l);
+            a.dealloc(r, l);
+            assert_eq!(a.parked_bytes(), MIN_CACHED);
         }
     }
 

@@ -328,6 +328,18 @@ fn get_num_threads() -> usize {
     pool::num_threads()
 }
 
+/// Keep large freed buffers for reuse (the default) or return them to the system at once.
+#[pyfunction]
+fn set_buffer_reuse(on: bool) {
+    ALLOCATOR.set_enabled(on);
+}
+
+/// Whether large freed buffers are kept for reuse, and how many bytes are parked now.
+#[pyfunction]
+fn buffer_reuse() -> (bool, usize) {
+    (ALLOCATOR.enabled(), ALLOCATOR.parked_bytes())
+}
+
 /// Name of the kernel level in use: "avx512", "avx2" or "baseline".
 #[pyfunction]
 fn fps_kernel() -> &'static str {
@@ -358,6 +370,8 @@ fn _pointproc(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(get_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(fps_kernel, m)?)?;
+    m.add_function(wrap_pyfunction!(set_buffer_reuse, m)?)?;
+    m.add_function(wrap_pyfunction!(buffer_reuse, m)?)?;
     m.add_function(wrap_pyfunction!(set_max_kernel, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
