@@ -12,6 +12,7 @@ import argparse
 import importlib.util
 import os
 import platform
+import resource
 import statistics
 import sys
 import time
@@ -161,19 +162,22 @@ def bench_pipeline(rows: list[list[str]], quick: bool) -> None:
         return pc.farthest_point_sampling(merged.points, 4096)
 
     rep = 15 if quick else 51
-    times: dict[bool, tuple[float, float, float]] = {}
-    for reuse in (True, False):
+    times: dict[bool, tuple[float, float, float, float]] = {}
+    for reuse in (False, True):
         pc.set_buffer_reuse(reuse)
         t_merge = median_ms(lambda: pc.merge_frames(frames, box=box), rep)
         t_fps = median_ms(lambda: pc.farthest_point_sampling(cloud.points, 4096), rep)
-        times[reuse] = (t_merge, t_fps, median_ms(run, rep))
+        faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        t_all = median_ms(run, rep)
+        faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0) / (rep + 1)
+        times[reuse] = (t_merge, t_fps, t_all, faults)
     pc.set_buffer_reuse(True)
-    (m_on, f_on, p_on), (m_off, f_off, p_off) = times[True], times[False]
+    (m_on, f_on, p_on, pf_on), (m_off, f_off, p_off, pf_off) = times[True], times[False]
     rows.append(
         [
-            f"4 × 256² cameras → merged crop ({n} pts) → FPS 4096 (merge + FPS)",
-            f"{p_on:.2f} ({m_on:.2f} + {f_on:.2f})",
-            f"no buffer reuse {p_off:.2f} ({m_off:.2f} + {f_off:.2f})",
+            f"4 × 256² cameras → merged crop ({n} pts) → FPS 4096: total (merge + FPS), page faults/call",
+            f"{p_on:.2f} ({m_on:.2f} + {f_on:.2f}), {pf_on:.0f}",
+            f"no buffer reuse {p_off:.2f} ({m_off:.2f} + {f_off:.2f}), {pf_off:.0f}",
             "–",
             "–",
             "–",

@@ -28,7 +28,23 @@ def test_run_json_summary_and_recording(capsys: pytest.CaptureFixture[str], tmp_
         assert e["success"] is True
         assert 1 <= e["steps"] <= 25
         assert set(e["latencies"]) >= {"policy_time", "plan_time", "motion_time", "frame_age"}
+        assert e["expert_error_mm"]["grasp"] < 1.0  # the expert against itself
     assert any(line.startswith("summary: 2/2") for line in out)
+    assert any("mm from the expert's" in line for line in out)
+
+
+@pytest.mark.sim
+def test_eval_reports_runs_median_and_the_distance_from_the_expert(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["-q", "eval", "--robot", "sim-ur3", "--policy", "expert", "--episodes", "1", "--runs", "2"]
+    assert cli.main([*argv, "--json"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    row = json.loads(out[-1])["tasks"]["peg-insertion"]
+    assert row["runs"] == [1.0, 1.0] and row["median"] == 1.0 and row["episodes"] == 1
+    table = row["expert_error_mm"]
+    assert set(table) == {"pre-grasp", "grasp", "raise", "pre-release", "release"}
+    assert all(v["median"] < 1.0 and v["count"] == 2 for v in table.values()), table
+    assert any("predicted keypose vs the expert's" in line for line in out)
+    assert cli.main(["-q", "eval", "--runs", "0"]) == 1
 
 
 def test_run_rejects_bad_arguments() -> None:

@@ -26,6 +26,9 @@ def test_full_episode_sim_ur3_through_emulator_and_nodes() -> None:
     lat = res.latencies()
     assert lat["plan_time"] > 0 and lat["motion_time"] > 0
     assert all(0 <= s.frame_age < 2.0 for s in res.logs)
+    # The expert's own keyposes coincide with the reference recomputed from the scene at each stage.
+    assert all(s.expert_position_error < 1e-3 for s in res.logs), [s.expert_position_error for s in res.logs]
+    assert set(res.expert_errors()) == {s.meta_label for s in res.logs}
 
 
 def test_full_episode_sim_panda_direct() -> None:
@@ -61,4 +64,23 @@ def test_metadp_policy_path_through_the_nodes() -> None:
         assert s.status in ("arrived", "refused"), s
         assert s.policy_time > 0 and s.pointmap_time > 0
         assert np.all(np.isfinite(s.target))
-    json.dumps(res.to_dict())
+        assert np.isfinite(s.expert_position_error) and s.expert_position_error > 1e-3  # untrained
+    json.dumps(res.to_dict(), allow_nan=False)
+
+
+def test_expert_error_table_and_json_without_nan() -> None:
+    from metadp_deploy.commands.eval import expert_error_table
+    from metadp_deploy.runtime.episode import EpisodeResult, StepLog
+
+    logs = [
+        StepLog(step=0, meta_label="grasp", status="arrived", expert_position_error=0.010),
+        StepLog(step=1, meta_label="grasp", status="arrived", expert_position_error=0.030),
+        StepLog(step=2, meta_label="raise", status="refused"),  # no reference: NaN, left out
+    ]
+    res = EpisodeResult(seed=0, success=False, steps=3, logs=logs)
+    assert res.expert_errors() == {"grasp": [0.010, 0.030]}
+    table = expert_error_table(res.expert_errors())
+    assert table["grasp"]["median"] == pytest.approx(20.0) and table["grasp"]["count"] == 2
+    assert table["grasp"]["p90"] == pytest.approx(28.0)
+    row = json.loads(json.dumps(res.to_dict(), allow_nan=False))["log"][2]
+    assert row["expert_position_error"] is None

@@ -10,6 +10,9 @@ from pathlib import Path
 
 HELP = "evaluate a checkpoint on the twin: per-task success over --runs runs of --episodes seeded episodes"
 
+# Besides success, each task's summary has the distance of every predicted keypose from the scripted expert's
+# keypose for the same stage and scene state, per meta label: how far a policy is from succeeding.
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", choices=("sim-ur3", "sim-panda"), default="sim-ur3", help="twin robot")
@@ -40,6 +43,21 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print a JSON summary as the last line of stdout")
 
 
+def expert_error_table(errors: dict[str, list[float]]) -> dict[str, dict[str, float]]:
+    """Per meta label: median and 90th percentile of the keypose position errors (mm) and their count."""
+    import numpy as np
+
+    return {
+        label: {
+            "median": float(np.median(v)) * 1e3,
+            "p90": float(np.percentile(v, 90)) * 1e3,
+            "count": float(len(v)),
+        }
+        for label, v in errors.items()
+        if v
+    }
+
+
 def main(args: argparse.Namespace) -> int:
     from metadp_deploy.runtime.embedded import DEFAULT_TASK, TwinRunConfig, run_twin
     from metadp_deploy.runtime.episode import EpisodeConfig
@@ -50,6 +68,7 @@ def main(args: argparse.Namespace) -> int:
     out: dict[str, dict[str, object]] = {}
     for task in tasks:
         rates: list[float] = []
+        errors: dict[str, list[float]] = {}
         for r in range(args.runs):
             cfg = TwinRunConfig(
                 robot=args.robot,
@@ -63,17 +82,34 @@ def main(args: argparse.Namespace) -> int:
                 backend=args.backend if args.robot == "sim-ur3" else "direct",
             )
             results = run_twin(cfg)
+            for res in results:
+                for label, errs in res.expert_errors().items():
+                    errors.setdefault(label, []).extend(errs)
             rate = sum(1 for x in results if x.success) / len(results)
             rates.append(rate)
             print(
                 f"{task} run {r}: {rate:.2f} ({sum(1 for x in results if x.success)}/{len(results)})",
                 flush=True,
             )
-        out[task] = {"runs": rates, "median": statistics.median(rates), "episodes": args.episodes}
+        out[task] = {
+            "runs": rates,
+            "median": statistics.median(rates),
+            "episodes": args.episodes,
+            "expert_error_mm": expert_error_table(errors),
+        }
     print(f"{'task':<16} {'median':>7}  runs")
     for task, row in out.items():
         runs = " ".join(f"{v:.2f}" for v in row["runs"])  # type: ignore[attr-defined]
         print(f"{task:<16} {row['median']:>7.2f}  {runs}")
+    for task, row in out.items():
+        table: dict[str, dict[str, float]] = row["expert_error_mm"]  # type: ignore[assignment]
+        if table:
+            print(f"{task}: predicted keypose vs the expert's for the same stage and scene (position, mm)")
+            for label, st in table.items():
+                print(
+                    f"  {label:<16} median {st['median']:7.1f}   p90 {st['p90']:7.1f}"
+                    f"   ({st['count']:.0f} steps)"
+                )
     if args.json:
         sys.stdout.write(json.dumps({"robot": args.robot, "policy": args.policy, "tasks": out}) + "\n")
     return 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import statistics
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -62,8 +63,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def summarize(results: Sequence[Any]) -> dict[str, Any]:
-    """The ``--json`` summary: ``episodes`` (success, steps, latencies each) and ``success_rate``."""
+    """The ``--json`` summary: ``episodes`` (success, steps, latencies each, and on the twin the median
+    distance of the predicted keyposes from the expert's per meta label, mm) and ``success_rate``."""
     eps = [r.to_dict() for r in results]
+    expert = [{label: statistics.median(v) * 1e3 for label, v in r.expert_errors().items()} for r in results]
     rate = sum(1 for e in eps if e["success"]) / len(eps) if eps else 0.0
     return {
         "episodes": [
@@ -74,8 +77,9 @@ def summarize(results: Sequence[Any]) -> dict[str, Any]:
                 "latencies": e["latencies"],
                 "error": e["error"],
                 "duration": e["duration"],
+                "expert_error_mm": x,
             }
-            for e in eps
+            for e, x in zip(eps, expert, strict=True)
         ],
         "success_rate": rate,
     }
@@ -121,11 +125,14 @@ def main(args: argparse.Namespace) -> int:
 
         def report(res: EpisodeResult) -> None:
             lat = res.latencies()
+            errs = [e for v in res.expert_errors().values() for e in v]
+            vs_expert = f"; keyposes {statistics.median(errs) * 1e3:.0f} mm from the expert's" if errs else ""
             print(
                 f"episode seed={res.seed}: {'success' if res.success else 'failure'} in {res.steps} keyposes "
                 f"({res.duration:.1f} s; policy {lat['policy_time'] * 1e3:.0f} ms, "
                 f"plan {lat['plan_time'] * 1e3:.1f} ms, "
-                f"motion {lat['motion_time']:.2f} s){'' if res.error is None else ' — ' + res.error}",
+                f"motion {lat['motion_time']:.2f} s{vs_expert})"
+                f"{'' if res.error is None else ' — ' + res.error}",
                 flush=True,
             )
 

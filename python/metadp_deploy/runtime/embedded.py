@@ -23,6 +23,7 @@ from typing import Any, Literal
 import numpy as np
 
 from metadp_deploy.motion import ArmKinematics, PandaKinematics, URKinematics
+from metadp_deploy.motion.rotations import matrix_to_pose
 from metadp_deploy.robots.base import Robot
 from metadp_deploy.runtime.driver import DriverConfig, DriverCore
 from metadp_deploy.runtime.episode import EpisodeConfig, EpisodeResult, EpisodeRunner, StepLog
@@ -320,6 +321,9 @@ def run_twin(
                 with nodes.lock:
                     return bool(t.success())
 
+            def reference(stage: int, t: Any = task) -> np.ndarray | None:
+                return expert_keypose(t, stage, nodes.lock)
+
             runner = EpisodeRunner(
                 nodes.controller,
                 task.stage_label,
@@ -327,6 +331,7 @@ def run_twin(
                 success=success,
                 config=dataclasses.replace(cfg.episode, max_keyposes=min(cfg.episode.max_keyposes, 25)),
                 on_step=on_step,
+                reference=reference,
             )
             res = runner.run(seed)
             results.append(res)
@@ -335,6 +340,20 @@ def run_twin(
     finally:
         nodes.close()
     return results
+
+
+def expert_keypose(task: Any, stage: int, lock: Any) -> np.ndarray | None:
+    """The scripted expert's ``(7,)`` keypose for ``stage`` from the task's current scene (None when the
+    expert has fewer stages or cannot plan from this state, e.g. after a failed grasp)."""
+    with lock:
+        try:
+            kp = None
+            for i, kp in enumerate(task.expert()):
+                if i == stage:
+                    return np.asarray(matrix_to_pose(kp.T_base_tcp), np.float64)
+        except Exception as exc:  # the expert reads the live scene; any failure only loses the diagnostic
+            logger.debug("no expert reference for stage %d: %s", stage, exc)
+    return None
 
 
 @contextlib.contextmanager

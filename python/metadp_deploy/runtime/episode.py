@@ -3,18 +3,25 @@
 Each step: read the robot state, ask the policy node for the next keypose with the stage's meta label, send
 it to the driver, wait until it arrived (or was refused / the arm holds), log the timings, then ask the
 success oracle (the twin's; a real robot has none and runs to ``max_keyposes`` or a stop).
+
+On the twin the runner can also compare each predicted keypose with the scripted expert's for the same
+stage from the same scene state (``reference``): the keypose error that says how far a policy is from
+succeeding when its success rate is still zero.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from metadp_deploy.runtime.driver import pose_error
 from metadp_deploy.runtime.messages import PredictRequest
 from metadp_deploy.runtime.nodes import ControllerNode, PredictionError
 
@@ -44,7 +51,12 @@ class EpisodeConfig:
 
 @dataclasses.dataclass
 class StepLog:
-    """One keypose step. Times in seconds, errors in metres / radians."""
+    """One keypose step. Times in seconds, errors in metres / radians.
+
+    ``position_error``/``orientation_error`` are the arm's final error against the target;
+    ``expert_position_error``/``expert_orientation_error`` the target's distance from the expert's keypose
+    for the same stage (NaN without a reference).
+    """
 
     step: int
     meta_label: str
@@ -60,6 +72,8 @@ class StepLog:
     orientation_error: float = 0.0
     target: list[float] = dataclasses.field(default_factory=list)
     gripper_open: bool = True
+    expert_position_error: float = math.nan
+    expert_orientation_error: float = math.nan
 
 
 @dataclasses.dataclass
@@ -81,6 +95,14 @@ class EpisodeResult:
             out[key] = float(np.median(vals)) if vals else 0.0
         return out
 
+    def expert_errors(self) -> dict[str, list[float]]:
+        """Per meta label, the position errors (m) of the predicted keyposes against the expert's."""
+        out: dict[str, list[float]] = {}
+        for s in self.logs:
+            if not math.isnan(s.expert_position_error):
+                out.setdefault(s.meta_label, []).append(s.expert_position_error)
+        return out
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "seed": self.seed,
@@ -89,8 +111,13 @@ class EpisodeResult:
             "error": self.error,
             "duration": self.duration,
             "latencies": self.latencies(),
-            "log": [dataclasses.asdict(s) for s in self.logs],
+            "log": [_jsonable(dataclasses.asdict(s)) for s in self.logs],
         }
+
+
+def _jsonable(row: dict[str, Any]) -> dict[str, Any]:
+    """NaN → None (JSON has no NaN)."""
+    return {k: None if isinstance(v, float) and math.isnan(v) else v for k, v in row.items()}
 
 
 class EpisodeRunner:
@@ -103,6 +130,8 @@ class EpisodeRunner:
         success: the success oracle (None: no oracle, run to ``max_keyposes``).
         config: episode settings.
         on_step: called after each step (e.g. to record it).
+        reference: the expert's ``(7,)`` keypose for stage ``n`` from the current scene (None when it has
+            none); each prediction's distance from it is logged.
     """
 
     def __init__(
@@ -114,7 +143,9 @@ class EpisodeRunner:
         success: Callable[[], bool] | None = None,
         config: EpisodeConfig | None = None,
         on_step: Callable[[StepLog], None] | None = None,
+        reference: Callable[[int], NDArray[np.float64] | None] | None = None,
     ) -> None:
+        self.reference = reference
         self.controller = controller
         self.label_at = label_at
         self.instruction = instruction
@@ -154,6 +185,7 @@ class EpisodeRunner:
                 logger.warning("episode %d: %s", seed, error)
                 logs.append(StepLog(step=step, meta_label=label, status="no_keypose", reason=str(exc)))
                 break
+            ref = self.reference(stage) if self.reference is not None else None
             tid = ctl.send_target(reply.pose, reply.gripper_open)
             log = StepLog(
                 step=step,
@@ -166,6 +198,8 @@ class EpisodeRunner:
                 target=reply.pose.tolist(),
                 gripper_open=reply.gripper_open,
             )
+            if ref is not None:
+                log.expert_position_error, log.expert_orientation_error = pose_error(reply.pose, ref)
             try:
                 st = ctl.wait_status(tid, {"arrived"}, timeout=cfg.motion_timeout)
             except TimeoutError as exc:
