@@ -34,7 +34,9 @@ def test_run_json_summary_and_recording(capsys: pytest.CaptureFixture[str], tmp_
 
 
 @pytest.mark.sim
-def test_eval_reports_runs_median_and_the_distance_from_the_expert(capsys: pytest.CaptureFixture[str]) -> None:
+def test_eval_reports_runs_median_and_the_distance_from_the_expert(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     argv = ["-q", "eval", "--robot", "sim-ur3", "--policy", "expert", "--episodes", "1", "--runs", "2"]
     assert cli.main([*argv, "--json"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
