@@ -224,39 +224,42 @@ fn update_max_generic<const BITS_MIN: bool>(
     m
 }
 
-/// [`update_max_generic`] for slices whose length is a multiple of [`LANES`] (padded leaves): whole
-/// vectors only, no remainder loop.
+/// [`update_max_generic`] over whole blocks (padded leaves): one contiguous stream, no remainder loop.
 #[inline(always)]
-fn update_max_lanes<const BITS_MIN: bool>(
-    xs: &[f32],
-    ys: &[f32],
-    zs: &[f32],
-    dist: &mut [f32],
-    p: [f32; 3],
-) -> u32 {
+fn update_max_blocks<const BITS_MIN: bool>(blocks: &mut [Block], p: [f32; 3]) -> u32 {
     let mut m = [0_u32; LANES];
-    let lanes = xs
-        .chunks_exact(LANES)
-        .zip(ys.chunks_exact(LANES))
-        .zip(zs.chunks_exact(LANES))
-        .zip(dist.chunks_exact_mut(LANES));
-    for (((x, y), z), d) in lanes {
+    for b in blocks {
         for i in 0..LANES {
-            let dx = x[i] - p[0];
-            let dy = y[i] - p[1];
-            let dz = z[i] - p[2];
+            let dx = b.x[i] - p[0];
+            let dy = b.y[i] - p[1];
+            let dz = b.z[i] - p[2];
             let nd = (dx * dx + dy * dy) + dz * dz;
             let bits = if BITS_MIN {
-                nd.to_bits().min(d[i].to_bits())
+                nd.to_bits().min(b.d[i].to_bits())
             } else {
-                let cur = d[i];
+                let cur = b.d[i];
                 (if nd < cur { nd } else { cur }).to_bits()
             };
-            d[i] = f32::from_bits(bits);
+            b.d[i] = f32::from_bits(bits);
             m[i] = m[i].max(bits);
         }
     }
     m.into_iter().max().unwrap_or(0)
+}
+
+/// First position (lane index over the blocks) whose `d` has the bit pattern `bits` (0 when none).
+#[inline(always)]
+fn first_with_bits_blocks(blocks: &[Block], bits: u32) -> usize {
+    for (c, b) in blocks.iter().enumerate() {
+        let mut mask = 0_u32;
+        for (i, d) in b.d.iter().enumerate() {
+            mask |= u32::from(d.to_bits() == bits) << i;
+        }
+        if mask != 0 {
+            return LANES * c + mask.trailing_zeros() as usize;
+        }
+    }
+    0
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -425,12 +428,28 @@ struct Link {
     max_pos: u32,
 }
 
+/// [`LANES`] points and their `d`, one after the other (tree position `p` is lane `p % LANES` of block
+/// `p / LANES`): a leaf is a run of whole blocks, read by the distance kernel as one contiguous stream.
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(64))]
+struct Block {
+    x: [f32; LANES],
+    y: [f32; LANES],
+    z: [f32; LANES],
+    d: [f32; LANES],
+}
+
+/// A block of padding: points at infinity with `d = 0`.
+const PAD_BLOCK: Block = Block {
+    x: [f32::INFINITY; LANES],
+    y: [f32::INFINITY; LANES],
+    z: [f32::INFINITY; LANES],
+    d: [0.0; LANES],
+};
+
 struct BucketTree {
     /// Points in tree order: each leaf's points contiguous and in input order, then its padding.
-    xs: Vec<f32>,
-    ys: Vec<f32>,
-    zs: Vec<f32>,
-    dist: Vec<f32>,
+    blocks: Vec<Block>,
     /// Tree position → input index (`u32::MAX` for padding).
     order: Vec<u32>,
     /// Per node (node 0 is the root; children have larger indices than their parent): the box and the
@@ -645,6 +664,37 @@ fn scan(points: &[f32]) -> Scan {
 }
 
 impl BucketTree {
+    /// Ask the CPU to start loading block `b` (a hint; no effect on results).
+    #[inline(always)]
+    fn prefetch_block(&self, b: usize) {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(block) = self.blocks.get(b) {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let at = std::ptr::from_ref(block).cast::<i8>();
+            // SAFETY: prefetching is a hint that never faults; the four lines lie inside this 256-byte
+            // block (64-byte aligned).
+            unsafe {
+                for line in 0..4 {
+                    _mm_prefetch::<_MM_HINT_T0>(at.add(64 * line));
+                }
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn point(&self, pos: usize) -> [f32; 3] {
+        let b = &self.blocks[pos / LANES];
+        let l = pos % LANES;
+        [b.x[l], b.y[l], b.z[l]]
+    }
+
+    #[inline(always)]
+    fn set_point(&mut self, pos: usize, p: [f32; 3]) {
+        let b = &mut self.blocks[pos / LANES];
+        let l = pos % LANES;
+        (b.x[l], b.y[l], b.z[l]) = (p[0], p[1], p[2]);
+    }
+
     /// Build over the finite points of `points` (`3·N`, interleaved) whose bounds are `lo..hi` (from
     /// [`scan`]); `start` is the input index of the first sample (finite).
     fn build(points: &[f32], lo: [f32; 3], hi: [f32; 3], start: usize) -> Self {
@@ -701,14 +751,11 @@ impl BucketTree {
         }
         drop(hists);
         // Pass 2: scatter into tree order (padding: points at infinity, no input index).
-        let mut xs = vec![f32::INFINITY; len];
-        let mut ys = vec![f32::INFINITY; len];
-        let mut zs = vec![f32::INFINITY; len];
+        let mut blocks = vec![PAD_BLOCK; len / LANES];
         let mut order = vec![u32::MAX; len];
+        // `Block` is `repr(C)`: 4·LANES consecutive f32 (x lanes, y lanes, z lanes, d lanes).
         let out = (
-            SharedMut(xs.as_mut_ptr()),
-            SharedMut(ys.as_mut_ptr()),
-            SharedMut(zs.as_mut_ptr()),
+            SharedMut(blocks.as_mut_ptr().cast::<f32>()),
             SharedMut(order.as_mut_ptr()),
         );
         codes
@@ -717,7 +764,7 @@ impl BucketTree {
             .zip(cursors.par_iter_mut())
             .enumerate()
             .for_each(|(t, ((code, pts), cur))| {
-                let (ox, oy, oz, oo) = out;
+                let (ob, oo) = out;
                 for (i, (&cell, p)) in code.iter().zip(pts.chunks_exact(3)).enumerate() {
                     if cell == u32::MAX {
                         continue;
@@ -728,20 +775,18 @@ impl BucketTree {
                     // SAFETY: `pos` lies in this task's own share of leaf `l`'s real range (the cursors
                     // start each task after the points of earlier tasks and advance once per point of
                     // this task in the leaf), so no two tasks write one position, and `pos < len`.
+                    let at = 4 * LANES * (pos / LANES) + pos % LANES;
                     unsafe {
-                        ox.write(pos, p[0]);
-                        oy.write(pos, p[1]);
-                        oz.write(pos, p[2]);
+                        ob.write(at, p[0]);
+                        ob.write(at + LANES, p[1]);
+                        ob.write(at + 2 * LANES, p[2]);
                         oo.write(pos, (t * chunk + i) as u32);
                     }
                 }
             });
         drop(codes);
         let mut tree = BucketTree {
-            xs,
-            ys,
-            zs,
-            dist: Vec::new(),
+            blocks,
             order,
             boxes: Vec::new(),
             links: Vec::new(),
@@ -767,14 +812,17 @@ impl BucketTree {
         let mut lo = [f32::INFINITY; 3];
         let mut hi = [f32::NEG_INFINITY; 3];
         for j in a..b {
-            for (ax, v) in [self.xs[j], self.ys[j], self.zs[j]].into_iter().enumerate() {
+            for (ax, v) in self.point(j).into_iter().enumerate() {
                 lo[ax] = lo[ax].min(v);
                 hi[ax] = hi[ax].max(v);
             }
         }
         let grid = Grid::new(lo, hi, NESTED_BITS);
         let codes: Vec<u32> = (a..b)
-            .map(|j| grid.cell(self.xs[j], self.ys[j], self.zs[j]))
+            .map(|j| {
+                let [x, y, z] = self.point(j);
+                grid.cell(x, y, z)
+            })
             .collect();
         let mut hist = vec![0_u32; grid.cells()];
         for &c in &codes {
@@ -784,11 +832,9 @@ impl BucketTree {
         if local[0].children == 0 {
             return Vec::new();
         }
-        let base = self.xs.len();
+        let base = self.order.len();
         let len = place_leaves(&mut local, base);
-        self.xs.resize(len, f32::INFINITY);
-        self.ys.resize(len, f32::INFINITY);
-        self.zs.resize(len, f32::INFINITY);
+        self.blocks.resize(len / LANES, PAD_BLOCK);
         self.order.resize(len, u32::MAX);
         let mut cell_leaf = vec![0_u32; grid.cells()];
         let mut cursor: Vec<u32> = local.iter().map(|nd| nd.start).collect();
@@ -802,9 +848,8 @@ impl BucketTree {
             let li = cell_leaf[c as usize] as usize;
             let pos = cursor[li] as usize;
             cursor[li] += 1;
-            self.xs[pos] = self.xs[j];
-            self.ys[pos] = self.ys[j];
-            self.zs[pos] = self.zs[j];
+            let pt = self.point(j);
+            self.set_point(pos, pt);
             self.order[pos] = self.order[j];
         }
         // Splice: local node 0 becomes node `l`, local node i ≥ 1 becomes node `first + i − 1`.
@@ -835,21 +880,19 @@ impl BucketTree {
     /// Tight boxes (leaves from their points, parents as the union of their children), the sampling
     /// arrays, and the initial distances (+inf for points, 0 for padding).
     fn finish(&mut self, nodes: &mut [Node], start: usize) {
-        self.dist = vec![0.0; self.xs.len()];
         for i in (0..nodes.len()).rev() {
             let nd = nodes[i];
             let mut lo = [f32::INFINITY; 3];
             let mut hi = [f32::NEG_INFINITY; 3];
             if nd.children == 0 {
                 let (a, b) = (nd.start as usize, nd.end as usize);
-                for (ax, vals) in [&self.xs[a..b], &self.ys[a..b], &self.zs[a..b]]
-                    .into_iter()
-                    .enumerate()
-                {
-                    lo[ax] = vals.iter().copied().fold(f32::INFINITY, f32::min);
-                    hi[ax] = vals.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                for j in a..b {
+                    for (ax, v) in self.point(j).into_iter().enumerate() {
+                        lo[ax] = lo[ax].min(v);
+                        hi[ax] = hi[ax].max(v);
+                    }
+                    self.blocks[j / LANES].d[j % LANES] = f32::INFINITY;
                 }
-                self.dist[a..b].fill(f32::INFINITY);
                 if let Some(j) = self.order[a..b].iter().position(|&o| o as usize == start) {
                     self.start_pos = a + j;
                 }
@@ -904,16 +947,11 @@ impl BucketTree {
     #[inline(always)]
     fn update_leaf<const BITS_MIN: bool>(&mut self, id: usize, p: [f32; 3]) -> bool {
         let link = self.links[id];
-        let (a, b) = (link.start as usize, link.end as usize);
-        let bits = update_max_lanes::<BITS_MIN>(
-            &self.xs[a..b],
-            &self.ys[a..b],
-            &self.zs[a..b],
-            &mut self.dist[a..b],
-            p,
-        );
+        let (a, b) = (link.start as usize / LANES, link.end as usize / LANES);
+        let blocks = &mut self.blocks[a..b];
+        let bits = update_max_blocks::<BITS_MIN>(blocks, p);
         // Leaves hold their points in input order: the first maximum has the lowest input index.
-        let pos = (a + first_with_bits(&self.dist[a..b], bits)) as u32;
+        let pos = (LANES * a + first_with_bits_blocks(blocks, bits)) as u32;
         let changed = bits != self.boxes[id].max_d.to_bits() || pos != link.max_pos;
         self.boxes[id].max_d = f32::from_bits(bits);
         self.links[id].max_pos = pos;
@@ -953,18 +991,24 @@ impl BucketTree {
         p: [f32; 3],
         stack: &mut Vec<u32>,
         passed: &mut Vec<u32>,
+        leaves: &mut Vec<u32>,
     ) {
         if self.skip(0, p) {
             return;
         }
         stack.clear();
         passed.clear();
+        leaves.clear();
         stack.push(0);
         while let Some(id) = stack.pop() {
             let id = id as usize;
             let link = self.links[id];
             if link.children == 0 {
-                self.dirty[id] = self.update_leaf::<BITS_MIN>(id, p);
+                // Updated after the walk: the box tests above read only their own node's maximum, which
+                // no leaf update of this step changes, so the order does not matter. Meanwhile the
+                // leaf's first block is fetched.
+                self.prefetch_block(link.start as usize / LANES);
+                leaves.push(id as u32);
                 continue;
             }
             passed.push(id as u32);
@@ -973,6 +1017,9 @@ impl BucketTree {
                     stack.push(c);
                 }
             }
+        }
+        for &id in leaves.iter() {
+            self.dirty[id as usize] = self.update_leaf::<BITS_MIN>(id as usize, p);
         }
         for &id in passed.iter().rev() {
             let id = id as usize;
@@ -992,14 +1039,15 @@ impl BucketTree {
         let mut out = Vec::with_capacity(k);
         let mut stack = Vec::with_capacity(64);
         let mut passed = Vec::with_capacity(self.links.len());
+        let mut leaves = Vec::with_capacity(self.links.len());
         let mut pos = self.start_pos;
         for i in 0..k {
             out.push(i64::from(self.order[pos]));
             if i + 1 == k {
                 break;
             }
-            let p = [self.xs[pos], self.ys[pos], self.zs[pos]];
-            self.step::<BITS_MIN>(p, &mut stack, &mut passed);
+            let p = self.point(pos);
+            self.step::<BITS_MIN>(p, &mut stack, &mut passed, &mut leaves);
             pos = self.links[0].max_pos as usize;
         }
         out
