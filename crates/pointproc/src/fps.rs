@@ -32,7 +32,8 @@ pub enum Method {
     Bucket,
 }
 
-/// Points per bucket at most (leaf size of the kd-tree).
+/// Points per bucket (a leaf of the tree) at most, except in a cell that no grid splits further: up to
+/// `OVERFULL`·`LEAF_SIZE` after the last nested level, any number when the points coincide.
 pub const LEAF_SIZE: usize = 256;
 /// Relative margin on the box test, computed in `f32`: larger than the rounding error of a point's
 /// squared distance (≤ 5 ulp ≈ 6e-7) plus that of the box distance itself (≤ 6 ulp), so a skipped box is
