@@ -320,7 +320,8 @@ def farthest_point_sampling(
     The result equals textbook FPS run from ``start``: each step picks the point with the largest squared
     Euclidean distance (float32, computed as ``(dx² + dy²) + dz²``) to the points already picked, ties going
     to the lowest index. ``method="bucket"`` (buckets of nearby points from a grid counting sort, in a tree
-    whose regions are skipped when their farthest point cannot change, in the style of QuickFPS) returns exactly the same indices as ``method="vanilla"``, faster.
+    whose regions are skipped when their farthest point cannot change, in the style of QuickFPS) returns
+    exactly the same indices as ``method="vanilla"``, faster.
     If the cloud has fewer distinct points than ``k``, once every remaining distance is zero the sequence
     continues with the lowest index of distance zero (as textbook FPS does).
 
