@@ -74,6 +74,21 @@ def test_resume_equals_uninterrupted_run(tmp_path: Path, tiny_run: RunConfig) ->
     assert rows[0].startswith("step,split,loss") and len(rows) == 1 + 6
 
 
+def test_resume_applies_the_run_configs_learning_rate(
+    tmp_path: Path, tiny_run: RunConfig, caplog: pytest.LogCaptureFixture
+) -> None:
+    ds = SyntheticKeyposeDataset(2, image_size=(32, 32))
+    run = _run(tiny_run, steps=2, ckpt_every=2, lr=3e-4)
+    Trainer(run, ds, tmp_path / "run", collate=collate, progress=False).fit()
+    slower = dataclasses.replace(run, train=dataclasses.replace(run.train, steps=4, lr=1e-4))
+    with caplog.at_level("INFO", logger="metadp_deploy.policy.training"):
+        resumed = Trainer(slower, ds, tmp_path / "run", collate=collate, progress=False, resume=True)
+    assert {g["lr"] for g in resumed.optimizer.param_groups} == {1e-4}
+    assert "learning rate 0.0003 → 0.0001" in caplog.text
+    resumed.fit()
+    assert resumed.step == 4
+
+
 def test_staged_schedule_trains_task_subsets_and_snapshots_meta(
     tmp_path: Path, tiny_run: RunConfig, dataset: SyntheticKeyposeDataset
 ) -> None:

@@ -487,6 +487,14 @@ class Trainer:
                 raise CheckpointError("--resume: EMA is on but the checkpoint has no EMA weights")
             self.ema = {k: v.to(self.device) for k, v in state["ema"].items()}
         self.optimizer.load_state_dict(state["optimizer"])
+        # The run config's learning rate applies from here on (the optimizer state would restore the old one
+        # silently); an unchanged rate keeps the resumed run bit-identical to an uninterrupted one.
+        lr = self.run.train.lr
+        old = sorted({float(g["lr"]) for g in self.optimizer.param_groups})
+        if old != [lr]:
+            logger.info("--resume: learning rate %s → %s (train.lr)", ", ".join(f"{v:g}" for v in old), lr)
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
         self.scaler.load_state_dict(state["scaler"])
         self.noise_gen.set_state(state["noise_gen"])
         self.step, self.epoch = int(state["step"]), int(state["epoch"])
