@@ -13,6 +13,10 @@ from metadp_deploy.runtime.episode import EpisodeConfig
 
 pytestmark = pytest.mark.sim
 
+#: Pre-grasp distance from the expert's that the shipped checkpoint must stay within on seed 1001, m (it
+#: measured 0.9 mm there; CPUs with other vector units may round the network slightly differently).
+PREGRASP_TOL = 0.010
+
 
 def test_full_episode_sim_ur3_through_emulator_and_nodes() -> None:
     """sim-ur3: twin behind the UR emulator, UR socket client, driver/camera/policy/controller nodes."""
@@ -34,6 +38,18 @@ def test_full_episode_sim_ur3_through_emulator_and_nodes() -> None:
 def test_full_episode_sim_panda_direct() -> None:
     results = run_twin(TwinRunConfig(robot="sim-panda", policy="expert", episodes=1, seed=1))
     assert results[0].success, results[0].error
+
+
+def test_shipped_checkpoint_predicts_the_first_keypose_near_the_experts() -> None:
+    """The packaged default checkpoint loads and, on an unseen seeded scene, predicts the pre-grasp within
+    millimetres of the scripted expert's (median 1.9 mm over the 125 evaluation episodes)."""
+    run = TwinRunConfig(
+        robot="sim-ur3", backend="direct", episodes=1, seed=1001, episode=EpisodeConfig(max_keyposes=1)
+    )
+    (res,) = run_twin(run)
+    (step,) = res.logs
+    assert step.meta_label == "pre-grasp" and step.status == "arrived", step
+    assert step.expert_position_error < PREGRASP_TOL, step.expert_position_error
 
 
 def test_metadp_policy_path_through_the_nodes() -> None:
