@@ -245,8 +245,17 @@ class Controller:
         self._thread.start()
 
     def close(self) -> None:
-        """Stop programs and the clock. Safe to call twice."""
+        """Stop programs (and wait for their threads, so none logs after the emulator is gone) and the
+        clock. Safe to call twice."""
+        with self._cond:
+            programs = ([self._program] if self._program is not None else []) + list(self._secondary)
         self.stop_program("emulator shutting down")
+        for interp, _, halt in programs:
+            halt.set()
+            interp.close_sockets()
+        for _, thread, _ in programs:
+            if thread is not threading.current_thread():
+                thread.join(timeout=2.0)
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
