@@ -245,7 +245,7 @@ crate::isa::multiversion!(fn mask_rows = mask_rows_generic(
     filter: &Filter,
     rows: Rows,
 ) -> (Vec<u64>, usize));
-crate::isa::multiversion!(fn world_row = row_world_generic(
+crate::isa::multiversion!(fn world_row = row_world(
     frame: &DepthFrame<'_>,
     rays: &Rays,
     v: usize,
@@ -260,18 +260,6 @@ crate::isa::multiversion!(fn organized_rows = organized_rows_generic(
     first_row: usize,
     chunk: &mut [f32],
 ) -> ());
-
-#[inline(always)]
-fn row_world_generic(
-    frame: &DepthFrame<'_>,
-    rays: &Rays,
-    v: usize,
-    filter: &Filter,
-    z: &mut [f32],
-    out: &mut [f32],
-) {
-    row_world(frame, rays, v, filter, z, out);
-}
 
 #[inline(always)]
 fn organized_rows_generic(
