@@ -522,9 +522,10 @@ impl Grid {
     #[inline(always)]
     fn cell(&self, x: f32, y: f32, z: f32) -> u32 {
         let q = |v: f32, a: usize| {
-            let c = ((v - self.lo[a]) * self.scale[a]).clamp(0.0, self.max_q);
-            // SAFETY: `c` is in [0, 63] (clamped, and never NaN: `v`, `lo` and `scale` are finite and
-            // `v − lo` is at most the finite extent), so the conversion is exact in range.
+            // `max` before `min` maps NaN to 0: `v − lo` overflows to +inf on an axis whose extent does
+            // (scale 0 there), and inf · 0 is NaN.
+            let c = ((v - self.lo[a]) * self.scale[a]).max(0.0).min(self.max_q);
+            // SAFETY: `c` is a number in [0, 63] (never NaN, see above), so the conversion is exact.
             unsafe { c.to_int_unchecked::<u32>() }
         };
         SPREAD[q(x, 0) as usize] | (SPREAD[q(y, 1) as usize] << 1) | (SPREAD[q(z, 2) as usize] << 2)
@@ -933,6 +934,14 @@ impl BucketTree {
             })
             .collect();
         self.dirty = vec![false; nodes.len()];
+        // Initial maxima of the inner nodes (all d = +inf: the child holding the lowest input index). A
+        // step recomputes a node only when a child's maximum changed, which a bucket whose distances all
+        // stay +inf (overflowing coordinates) never reports.
+        for i in (0..nodes.len()).rev() {
+            if self.links[i].children > 0 {
+                self.reduce(i);
+            }
+        }
     }
 
     /// Whether node `id`'s box is so far from `p` that none of its points can get a smaller `d` from it.
@@ -1167,6 +1176,21 @@ mod tests {
         assert!(
             (biggest as usize) <= OVERFULL * LEAF_SIZE + LANES,
             "largest leaf {biggest}"
+        );
+    }
+
+    #[test]
+    fn coordinates_whose_extent_overflows_f32() {
+        // x spans ±3e38: the extent is +inf in f32 (the grid puts that axis in one cell), and distances
+        // across the sign overflow to +inf, so some buckets keep d = inf through the first steps (their
+        // parents' initial maxima must already follow the tie rule).
+        let mut pts = cloud(2000, 8);
+        for (i, p) in pts.chunks_exact_mut(3).enumerate() {
+            p[0] *= if i % 2 == 0 { 3e38 } else { -3e38 };
+        }
+        assert_eq!(
+            farthest_point_sampling(&pts, 300, 1, Method::Bucket, false).unwrap(),
+            textbook(&pts, 300, 1)
         );
     }
 
