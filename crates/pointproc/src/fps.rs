@@ -149,7 +149,15 @@ pub fn farthest_point_sampling(
             if k == 0 || k > s.valid {
                 return Err(bad_k(s.valid));
             }
-            Ok(BucketTree::build(points, s.lo, s.hi, start).sample(k))
+            // The first step is folded into the build (its pass over the buckets), the rest sampled.
+            let first = (k > 1).then(|| {
+                [
+                    points[3 * start],
+                    points[3 * start + 1],
+                    points[3 * start + 2],
+                ]
+            });
+            Ok(BucketTree::build(points, &s, first).sample(points, k, start))
         }),
     }
 }
@@ -225,11 +233,16 @@ fn update_max_generic<const BITS_MIN: bool>(
     m
 }
 
-/// [`update_max_generic`] over whole blocks (padded leaves): one contiguous stream, no remainder loop.
+/// [`update_max_generic`] over whole blocks (padded leaves), also finding where the new maximum is:
+/// returns its bits and its first position (lane index over the blocks; 0 when every `d` is 0). One
+/// contiguous stream, no remainder loop and no second pass: each lane keeps its maximum and the first
+/// block that reached it, and the lanes are merged at the end.
 #[inline(always)]
-fn update_max_blocks<const BITS_MIN: bool>(blocks: &mut [Block], p: [f32; 3]) -> u32 {
+fn update_argmax_blocks<const BITS_MIN: bool>(blocks: &mut [Block], p: [f32; 3]) -> (u32, usize) {
     let mut m = [0_u32; LANES];
-    for b in blocks {
+    let mut at = [0_u32; LANES];
+    for (c, b) in blocks.iter_mut().enumerate() {
+        let c = c as u32;
         for i in 0..LANES {
             let dx = b.x[i] - p[0];
             let dy = b.y[i] - p[1];
@@ -242,25 +255,23 @@ fn update_max_blocks<const BITS_MIN: bool>(blocks: &mut [Block], p: [f32; 3]) ->
                 (if nd < cur { nd } else { cur }).to_bits()
             };
             b.d[i] = f32::from_bits(bits);
-            m[i] = m[i].max(bits);
+            // Written as a max and a select (not one branch on `bits > m`), which keeps `m` in a register.
+            let old = m[i];
+            m[i] = old.max(bits);
+            at[i] = if bits > old { c } else { at[i] };
         }
     }
-    m.into_iter().max().unwrap_or(0)
-}
-
-/// First position (lane index over the blocks) whose `d` has the bit pattern `bits` (0 when none).
-#[inline(always)]
-fn first_with_bits_blocks(blocks: &[Block], bits: u32) -> usize {
-    for (c, b) in blocks.iter().enumerate() {
-        let mut mask = 0_u32;
-        for (i, d) in b.d.iter().enumerate() {
-            mask |= u32::from(d.to_bits() == bits) << i;
-        }
-        if mask != 0 {
-            return LANES * c + mask.trailing_zeros() as usize;
-        }
+    let best = m.into_iter().max().unwrap_or(0);
+    // The lowest position among the lanes holding the maximum, as a vector select and minimum.
+    let mut first = [u32::MAX; LANES];
+    for i in 0..LANES {
+        first[i] = if m[i] == best {
+            at[i] * LANES as u32 + i as u32
+        } else {
+            u32::MAX
+        };
     }
-    0
+    (best, first.into_iter().min().unwrap_or(0) as usize)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -376,7 +387,7 @@ fn padded(m: usize) -> usize {
     m.div_ceil(LANES) * LANES
 }
 
-/// A node while the tree is built (split into [`NodeBox`] and [`Link`] for sampling).
+/// A node of the binary tree the build makes (collapsed into [`Wide`] nodes for sampling).
 #[derive(Debug, Clone, Copy)]
 struct Node {
     lo: [f32; 3],
@@ -406,27 +417,50 @@ impl Node {
     }
 }
 
-/// The hot half of a node: its tight box and the exact maximum of `d` over its points.
+/// Children per node of the sampling tree.
+const WIDTH: usize = 16;
+/// Marks a child that is a bucket (a leaf); the other bits are its index in [`BucketTree::buckets`].
+const BUCKET: u32 = 1 << 31;
+
+/// A node of the sampling tree: up to [`WIDTH`] children (buckets or nodes) with their tight boxes and
+/// the exact maximum of `d` inside each, lane by lane, so that one vector test decides for all of them.
+/// Unused lanes have an empty box (`lo = +inf`), which every test skips.
 #[derive(Debug, Clone, Copy)]
-#[repr(C, align(32))]
-struct NodeBox {
-    lo: [f32; 3],
-    max_d: f32,
-    hi: [f32; 3],
-    _pad: f32,
+#[repr(C, align(64))]
+struct Wide {
+    lo: [[f32; WIDTH]; 3],
+    hi: [[f32; WIDTH]; 3],
+    /// The child's maximum of `d` (0 in unused lanes).
+    max_d: [f32; WIDTH],
+    /// Tree position of that maximum (the lowest input index on ties).
+    max_pos: [u32; WIDTH],
+    /// [`BUCKET`]` | index` or a node index.
+    child: [u32; WIDTH],
+    /// Lanes holding buckets (bit per lane).
+    bucket_lanes: u32,
+    count: u32,
 }
 
-/// The rest of a node.
-#[derive(Debug, Clone, Copy)]
-struct Link {
-    /// A leaf's padded range of tree positions.
-    start: u32,
-    end: u32,
-    first_child: u32,
-    /// Number of children (contiguous from `first_child`); 0 for a leaf.
-    children: u32,
-    /// Tree position holding `max_d` (lowest input index on ties).
-    max_pos: u32,
+impl Wide {
+    const EMPTY: Wide = Wide {
+        lo: [[f32::INFINITY; WIDTH]; 3],
+        hi: [[f32::INFINITY; WIDTH]; 3],
+        max_d: [0.0; WIDTH],
+        max_pos: [0; WIDTH],
+        child: [0; WIDTH],
+        bucket_lanes: 0,
+        count: 0,
+    };
+}
+
+/// A node being walked in a step: the lanes still to visit, whether a child's maximum changed, and the
+/// lane of its parent it hangs from.
+#[derive(Debug, Clone, Copy, Default)]
+struct Frame {
+    node: u32,
+    todo: u32,
+    lane: u32,
+    changed: bool,
 }
 
 /// [`LANES`] points and their `d`, one after the other (tree position `p` is lane `p % LANES` of block
@@ -453,36 +487,31 @@ struct BucketTree {
     blocks: Vec<Block>,
     /// Tree position → input index (`u32::MAX` for padding).
     order: Vec<u32>,
-    /// Per node (node 0 is the root; children have larger indices than their parent): the box and the
-    /// maximum of `d` (what the traversal reads most), and the point range and children.
-    boxes: Vec<NodeBox>,
-    links: Vec<Link>,
-    /// Per node: its maximum changed in the current step (always all false between steps).
-    dirty: Vec<bool>,
-    /// Tree position of the input point `start` given to [`BucketTree::build`].
-    start_pos: usize,
+    /// The sampling tree, node 0 its root.
+    wide: Vec<Wide>,
+    /// Per bucket: its padded range of tree positions (`start` a multiple of [`LANES`]).
+    buckets: Vec<(u32, u32)>,
+    /// The root's box and maximum (`d` and its tree position).
+    root_lo: [f32; 3],
+    root_hi: [f32; 3],
+    root_d: f32,
+    root_pos: u32,
+    /// Nodes on the longest path from the root (the walk's stack depth).
+    levels: usize,
+    /// The build took the first step (the distances are those to the first sample).
+    first_taken: bool,
 }
 
-/// The bit of `v` (< 2^10) at position `i` moved to position `3·i`.
+/// The bit of `v` (< 2^10) at position `i` moved to position `3·i` (shifts and masks, so a loop of
+/// these vectorises).
+#[inline(always)]
 const fn spread3(v: u32) -> u32 {
-    let mut out = 0;
-    let mut i = 0;
-    while i < 10 {
-        out |= ((v >> i) & 1) << (3 * i);
-        i += 1;
-    }
-    out
+    let mut x = v & 0x3ff;
+    x = (x | (x << 16)) & 0x0300_00ff;
+    x = (x | (x << 8)) & 0x0300_f00f;
+    x = (x | (x << 4)) & 0x030c_30c3;
+    (x | (x << 2)) & 0x0924_9249
 }
-
-const SPREAD: [u32; 64] = {
-    let mut t = [0_u32; 64];
-    let mut i = 0;
-    while i < 64 {
-        t[i] = spread3(i as u32);
-        i += 1;
-    }
-    t
-};
 
 /// Maps points to grid cells over a box: `bits` (≤ 6) bits per axis, Morton-ordered cell ids.
 #[derive(Clone, Copy)]
@@ -528,7 +557,112 @@ impl Grid {
             // SAFETY: `c` is a number in [0, 63] (never NaN, see above), so the conversion is exact.
             unsafe { c.to_int_unchecked::<u32>() }
         };
-        SPREAD[q(x, 0) as usize] | (SPREAD[q(y, 1) as usize] << 1) | (SPREAD[q(z, 2) as usize] << 2)
+        spread3(q(x, 0)) | (spread3(q(y, 1)) << 1) | (spread3(q(z, 2)) << 2)
+    }
+}
+
+/// A bucket as [`init_bucket`] leaves it: the bounds of its points and its maximum of `d` (`first`: the
+/// position of that maximum within the bucket).
+struct BucketInit {
+    lo: [f32; 3],
+    hi: [f32; 3],
+    max_d: f32,
+    first: u32,
+}
+
+/// Bounds of the first `real` points of `blocks` (a bucket): whole blocks lane by lane (a vector loop),
+/// the last, partly padded block point by point.
+#[inline(always)]
+fn bucket_bounds(blocks: &[Block], real: usize) -> ([f32; 3], [f32; 3]) {
+    #[inline(always)]
+    fn lanes(blocks: &[Block], axis: impl Fn(&Block) -> &[f32; LANES]) -> (f32, f32) {
+        let mut lo = [f32::INFINITY; LANES];
+        let mut hi = [f32::NEG_INFINITY; LANES];
+        for blk in blocks {
+            let v = axis(blk);
+            for l in 0..LANES {
+                lo[l] = if v[l] < lo[l] { v[l] } else { lo[l] };
+                hi[l] = if v[l] > hi[l] { v[l] } else { hi[l] };
+            }
+        }
+        (
+            lo.into_iter().fold(f32::INFINITY, f32::min),
+            hi.into_iter().fold(f32::NEG_INFINITY, f32::max),
+        )
+    }
+    let whole = &blocks[..real / LANES];
+    let (x, y, z) = (
+        lanes(whole, |blk| &blk.x),
+        lanes(whole, |blk| &blk.y),
+        lanes(whole, |blk| &blk.z),
+    );
+    let mut out = ([x.0, y.0, z.0], [x.1, y.1, z.1]);
+    if real % LANES != 0 {
+        let last = &blocks[real / LANES];
+        for l in 0..real % LANES {
+            for (ax, v) in [last.x[l], last.y[l], last.z[l]].into_iter().enumerate() {
+                out.0[ax] = out.0[ax].min(v);
+                out.1[ax] = out.1[ax].max(v);
+            }
+        }
+    }
+    out
+}
+
+/// Bounds of a bucket (`real` points, then padding) and, with `first`, its distances updated with that
+/// first sample; the maximum is then the new one, else `+inf` at the bucket's first point.
+#[inline(always)]
+fn init_bucket_generic(blocks: &mut [Block], real: usize, first: Option<[f32; 3]>) -> BucketInit {
+    let (lo, hi) = bucket_bounds(blocks, real);
+    let (max_d, first) = match first {
+        Some(p) => {
+            let (bits, at) = update_argmax_blocks::<false>(blocks, p);
+            (f32::from_bits(bits), at as u32)
+        }
+        None => (f32::INFINITY, 0),
+    };
+    BucketInit {
+        lo,
+        hi,
+        max_d,
+        first,
+    }
+}
+
+crate::isa::multiversion!(fn init_bucket = init_bucket_generic(
+    blocks: &mut [Block],
+    real: usize,
+    first: Option<[f32; 3]>,
+) -> BucketInit);
+
+/// `codes[j]` = the cell of point `j` of `points` (`3·m` floats, all finite).
+#[inline(always)]
+fn grid_cells_generic(grid: &Grid, points: &[f32], codes: &mut [u32]) {
+    for (c, p) in codes.iter_mut().zip(points.chunks_exact(3)) {
+        *c = grid.cell(p[0], p[1], p[2]);
+    }
+}
+
+crate::isa::multiversion!(fn grid_cells = grid_cells_generic(grid: &Grid, points: &[f32], codes: &mut [u32]) -> ());
+
+/// Add one to `hist[c]` for every cell `c` of `codes` but `u32::MAX`. Neighbouring points mostly share a
+/// cell, so runs are counted first (one memory update per run, not a chain of dependent increments).
+fn histogram(codes: &[u32], hist: &mut [u32]) {
+    let mut last = u32::MAX;
+    let mut run = 0_u32;
+    for &c in codes {
+        if c == last {
+            run += 1;
+        } else {
+            if last != u32::MAX {
+                hist[last as usize] += run;
+            }
+            last = c;
+            run = 1;
+        }
+    }
+    if last != u32::MAX {
+        hist[last as usize] += run;
     }
 }
 
@@ -622,45 +756,90 @@ struct Scan {
     first_bad: Option<usize>,
 }
 
+impl Scan {
+    fn empty() -> Self {
+        Scan {
+            lo: [f32::INFINITY; 3],
+            hi: [f32::NEG_INFINITY; 3],
+            valid: 0,
+            first_bad: None,
+        }
+    }
+
+    /// Add points (`3·m` floats) whose first one is input point `first`, one at a time.
+    fn add_points(&mut self, points: &[f32], first: usize) {
+        for (i, p) in points.chunks_exact(3).enumerate() {
+            if p[0].is_finite() && p[1].is_finite() && p[2].is_finite() {
+                for a in 0..3 {
+                    self.lo[a] = self.lo[a].min(p[a]);
+                    self.hi[a] = self.hi[a].max(p[a]);
+                }
+                self.valid += 1;
+            } else if self.first_bad.is_none() {
+                self.first_bad = Some(first + i);
+            }
+        }
+    }
+
+    fn merge(&mut self, other: &Scan) {
+        for a in 0..3 {
+            self.lo[a] = self.lo[a].min(other.lo[a]);
+            self.hi[a] = self.hi[a].max(other.hi[a]);
+        }
+        self.valid += other.valid;
+        self.first_bad = self.first_bad.or(other.first_bad);
+    }
+}
+
+/// Points per round of [`scan_chunk`]'s vector loop.
+const SCAN_ROUND: usize = 16;
+
+/// [`Scan`] of `points` (`3·m` floats) whose first one is input point `first`. The common case (every
+/// value finite) runs as a vector loop over the interleaved floats, lane `j` of a round holding axis
+/// `j % 3`; a chunk with an infinite or NaN value is scanned again point by point.
+fn scan_chunk(points: &[f32], first: usize) -> Scan {
+    const W: usize = 3 * SCAN_ROUND;
+    let mut lo = [f32::INFINITY; W];
+    let mut hi = [f32::NEG_INFINITY; W];
+    let mut bad = [0_u32; W];
+    let rounds = points.chunks_exact(W);
+    let tail = rounds.remainder();
+    for r in rounds {
+        for j in 0..W {
+            let v = r[j];
+            // Plain comparisons (one instruction each); a NaN here is caught by `bad` and rescanned.
+            lo[j] = if v < lo[j] { v } else { lo[j] };
+            hi[j] = if v > hi[j] { v } else { hi[j] };
+            // Exponent all ones: infinite or NaN.
+            bad[j] |= u32::from(v.to_bits() & 0x7f80_0000 == 0x7f80_0000);
+        }
+    }
+    let mut s = Scan::empty();
+    if bad.iter().any(|&b| b != 0) {
+        s.add_points(points, first);
+        return s;
+    }
+    for j in 0..W {
+        s.lo[j % 3] = s.lo[j % 3].min(lo[j]);
+        s.hi[j % 3] = s.hi[j % 3].max(hi[j]);
+    }
+    s.valid = (points.len() - tail.len()) / 3;
+    let mut rest = Scan::empty();
+    rest.add_points(tail, first + s.valid);
+    s.merge(&rest);
+    s
+}
+
 /// Bounds and count of the finite points, and the first non-finite input index (if any).
 fn scan(points: &[f32]) -> Scan {
     let per: Vec<Scan> = points
         .par_chunks(3 * SCAN_CHUNK)
         .enumerate()
-        .map(|(c, chunk)| {
-            let mut s = Scan {
-                lo: [f32::INFINITY; 3],
-                hi: [f32::NEG_INFINITY; 3],
-                valid: 0,
-                first_bad: None,
-            };
-            for (i, p) in chunk.chunks_exact(3).enumerate() {
-                if p[0].is_finite() && p[1].is_finite() && p[2].is_finite() {
-                    for a in 0..3 {
-                        s.lo[a] = s.lo[a].min(p[a]);
-                        s.hi[a] = s.hi[a].max(p[a]);
-                    }
-                    s.valid += 1;
-                } else if s.first_bad.is_none() {
-                    s.first_bad = Some(c * SCAN_CHUNK + i);
-                }
-            }
-            s
-        })
+        .map(|(c, chunk)| scan_chunk(chunk, c * SCAN_CHUNK))
         .collect();
-    let mut out = Scan {
-        lo: [f32::INFINITY; 3],
-        hi: [f32::NEG_INFINITY; 3],
-        valid: 0,
-        first_bad: None,
-    };
-    for s in per {
-        for a in 0..3 {
-            out.lo[a] = out.lo[a].min(s.lo[a]);
-            out.hi[a] = out.hi[a].max(s.hi[a]);
-        }
-        out.valid += s.valid;
-        out.first_bad = out.first_bad.or(s.first_bad);
+    let mut out = Scan::empty();
+    for s in &per {
+        out.merge(s);
     }
     out
 }
@@ -697,11 +876,12 @@ impl BucketTree {
         (b.x[l], b.y[l], b.z[l]) = (p[0], p[1], p[2]);
     }
 
-    /// Build over the finite points of `points` (`3·N`, interleaved) whose bounds are `lo..hi` (from
-    /// [`scan`]); `start` is the input index of the first sample (finite).
-    fn build(points: &[f32], lo: [f32; 3], hi: [f32; 3], start: usize) -> Self {
+    /// Build over the finite points of `points` (`3·N`, interleaved), given their [`scan`]; with `first`
+    /// (the first sample's coordinates) the first step is taken too.
+    fn build(points: &[f32], scan: &Scan, first: Option<[f32; 3]>) -> Self {
         let n = points.len() / 3;
-        let grid = Grid::new(lo, hi, TOP_BITS);
+        let all_finite = scan.first_bad.is_none();
+        let grid = Grid::new(scan.lo, scan.hi, TOP_BITS);
         let cells = grid.cells();
         // Pass 1, one task per thread: the cell of every point (u32::MAX when not finite) and a histogram.
         let chunk = n.div_ceil(rayon::current_num_threads().max(1)).max(1);
@@ -711,15 +891,19 @@ impl BucketTree {
             .zip(points.par_chunks(3 * chunk))
             .map(|(code, pts)| {
                 let mut h = vec![0_u32; cells];
-                for (c, p) in code.iter_mut().zip(pts.chunks_exact(3)) {
-                    if p[0].is_finite() && p[1].is_finite() && p[2].is_finite() {
-                        let cell = grid.cell(p[0], p[1], p[2]);
-                        h[cell as usize] += 1;
-                        *c = cell;
-                    } else {
-                        *c = u32::MAX;
+                if all_finite {
+                    grid_cells(&grid, pts, code);
+                } else {
+                    for (c, p) in code.iter_mut().zip(pts.chunks_exact(3)) {
+                        let finite = p[0].is_finite() && p[1].is_finite() && p[2].is_finite();
+                        *c = if finite {
+                            grid.cell(p[0], p[1], p[2])
+                        } else {
+                            u32::MAX
+                        };
                     }
                 }
+                histogram(code, &mut h);
                 h
             })
             .collect();
@@ -752,14 +936,31 @@ impl BucketTree {
             }
         }
         drop(hists);
-        // Pass 2: scatter into tree order (padding: points at infinity, no input index).
-        let mut blocks = vec![PAD_BLOCK; len / LANES];
-        let mut order = vec![u32::MAX; len];
+        // Pass 2: scatter into tree order, each point with d = +inf, and the padding (points at infinity
+        // with d = 0, no input index) after each leaf's points: together every lane of the arrays, which
+        // start uninitialised (no pass that fills them first).
+        let mut blocks: Vec<Block> = Vec::with_capacity(len / LANES);
+        let mut order: Vec<u32> = Vec::with_capacity(len);
         // `Block` is `repr(C)`: 4·LANES consecutive f32 (x lanes, y lanes, z lanes, d lanes).
         let out = (
-            SharedMut(blocks.as_mut_ptr().cast::<f32>()),
-            SharedMut(order.as_mut_ptr()),
+            SharedMut(blocks.spare_capacity_mut().as_mut_ptr().cast::<f32>()),
+            SharedMut(order.spare_capacity_mut().as_mut_ptr().cast::<u32>()),
         );
+        for &l in &leaves {
+            let (ob, oo) = out;
+            for pos in nodes[l].end as usize..nodes[l].start as usize + padded(nodes[l].count()) {
+                let at = 4 * LANES * (pos / LANES) + pos % LANES;
+                // SAFETY: `pos` is a padding position of leaf `l` (inside the capacity, `len`); the scatter
+                // writes only real positions.
+                unsafe {
+                    ob.write(at, f32::INFINITY);
+                    ob.write(at + LANES, f32::INFINITY);
+                    ob.write(at + 2 * LANES, f32::INFINITY);
+                    ob.write(at + 3 * LANES, 0.0);
+                    oo.write(pos, u32::MAX);
+                }
+            }
+        }
         codes
             .par_chunks(chunk)
             .zip(points.par_chunks(3 * chunk))
@@ -782,18 +983,29 @@ impl BucketTree {
                         ob.write(at, p[0]);
                         ob.write(at + LANES, p[1]);
                         ob.write(at + 2 * LANES, p[2]);
+                        ob.write(at + 3 * LANES, f32::INFINITY);
                         oo.write(pos, (t * chunk + i) as u32);
                     }
                 }
             });
         drop(codes);
+        // SAFETY: every position below `len` was written above (leaves' real ranges by the scatter, their
+        // padding before it; the leaves' padded ranges tile `0..len`).
+        unsafe {
+            blocks.set_len(len / LANES);
+            order.set_len(len);
+        }
         let mut tree = BucketTree {
             blocks,
             order,
-            boxes: Vec::new(),
-            links: Vec::new(),
-            dirty: Vec::new(),
-            start_pos: 0,
+            wide: Vec::new(),
+            buckets: Vec::new(),
+            root_lo: [0.0; 3],
+            root_hi: [0.0; 3],
+            root_d: 0.0,
+            root_pos: 0,
+            levels: 0,
+            first_taken: first.is_some(),
         };
         let mut todo: Vec<(usize, usize)> = leaves.into_iter().map(|l| (l, 0)).collect();
         while let Some((l, level)) = todo.pop() {
@@ -802,7 +1014,7 @@ impl BucketTree {
                 todo.extend(new.into_iter().map(|c| (c, level + 1)));
             }
         }
-        tree.finish(&mut nodes, start);
+        tree.finish(&mut nodes, first);
         tree
     }
 
@@ -852,6 +1064,7 @@ impl BucketTree {
             cursor[li] += 1;
             let pt = self.point(j);
             self.set_point(pos, pt);
+            self.blocks[pos / LANES].d[pos % LANES] = f32::INFINITY;
             self.order[pos] = self.order[j];
         }
         // Splice: local node 0 becomes node `l`, local node i ≥ 1 becomes node `first + i − 1`.
@@ -879,26 +1092,43 @@ impl BucketTree {
         new_leaves
     }
 
-    /// Tight boxes (leaves from their points, parents as the union of their children), the sampling
-    /// arrays, and the initial distances (+inf for points, 0 for padding).
-    fn finish(&mut self, nodes: &mut [Node], start: usize) {
+    /// Tight boxes (leaves from their points, parents as the union of their children) and the sampling
+    /// tree. With `first` (the first sample's coordinates), the buckets' distances are updated with it
+    /// in the same pass over their points (the first step, which touches every point, at no extra read).
+    fn finish(&mut self, nodes: &mut [Node], first: Option<[f32; 3]>) {
+        // The leaves' padded block ranges are disjoint: split the blocks into one slice per leaf (in
+        // address order) and set up the buckets in parallel.
+        let mut leaves: Vec<usize> = (0..nodes.len())
+            .filter(|&i| nodes[i].children == 0)
+            .collect();
+        leaves.sort_unstable_by_key(|&l| nodes[l].start);
+        let mut slices: Vec<&mut [Block]> = Vec::with_capacity(leaves.len());
+        let mut rest: &mut [Block] = &mut self.blocks;
+        let mut done = 0;
+        for &l in &leaves {
+            let a = nodes[l].start as usize / LANES;
+            let e = a + padded(nodes[l].count()) / LANES;
+            let (_, tail) = std::mem::take(&mut rest).split_at_mut(a - done);
+            let (mine, tail) = tail.split_at_mut(e - a);
+            slices.push(mine);
+            rest = tail;
+            done = e;
+        }
+        let init: Vec<BucketInit> = slices
+            .into_par_iter()
+            .zip(leaves.par_iter())
+            .map(|(blocks, &l)| init_bucket(blocks, nodes[l].count(), first))
+            .collect();
+        let mut start_max = vec![(f32::INFINITY, 0_u32); nodes.len()];
+        for (&l, b) in leaves.iter().zip(&init) {
+            (nodes[l].lo, nodes[l].hi) = (b.lo, b.hi);
+            start_max[l] = (b.max_d, nodes[l].start + b.first);
+        }
         for i in (0..nodes.len()).rev() {
             let nd = nodes[i];
-            let mut lo = [f32::INFINITY; 3];
-            let mut hi = [f32::NEG_INFINITY; 3];
-            if nd.children == 0 {
-                let (a, b) = (nd.start as usize, nd.end as usize);
-                for j in a..b {
-                    for (ax, v) in self.point(j).into_iter().enumerate() {
-                        lo[ax] = lo[ax].min(v);
-                        hi[ax] = hi[ax].max(v);
-                    }
-                    self.blocks[j / LANES].d[j % LANES] = f32::INFINITY;
-                }
-                if let Some(j) = self.order[a..b].iter().position(|&o| o as usize == start) {
-                    self.start_pos = a + j;
-                }
-            } else {
+            if nd.children > 0 {
+                let mut lo = [f32::INFINITY; 3];
+                let mut hi = [f32::NEG_INFINITY; 3];
                 let c0 = nd.first_child as usize;
                 for c in &nodes[c0..c0 + nd.children as usize] {
                     for ax in 0..3 {
@@ -906,185 +1136,293 @@ impl BucketTree {
                         hi[ax] = hi[ax].max(c.hi[ax]);
                     }
                 }
-            }
-            nodes[i].lo = lo;
-            nodes[i].hi = hi;
-        }
-        self.boxes = nodes
-            .iter()
-            .map(|nd| NodeBox {
-                lo: nd.lo,
-                max_d: f32::INFINITY,
-                hi: nd.hi,
-                _pad: 0.0,
-            })
-            .collect();
-        self.links = nodes
-            .iter()
-            .map(|nd| Link {
-                start: nd.start,
-                end: if nd.children == 0 {
-                    nd.start + padded(nd.count()) as u32
-                } else {
-                    nd.end
-                },
-                first_child: nd.first_child,
-                children: nd.children,
-                max_pos: nd.start,
-            })
-            .collect();
-        self.dirty = vec![false; nodes.len()];
-        // Initial maxima of the inner nodes (all d = +inf: the child holding the lowest input index). A
-        // step recomputes a node only when a child's maximum changed, which a bucket whose distances all
-        // stay +inf (overflowing coordinates) never reports.
-        for i in (0..nodes.len()).rev() {
-            if self.links[i].children > 0 {
-                self.reduce(i);
+                nodes[i].lo = lo;
+                nodes[i].hi = hi;
             }
         }
-    }
-
-    /// Whether node `id`'s box is so far from `p` that none of its points can get a smaller `d` from it.
-    #[inline(always)]
-    fn skip(&self, id: usize, p: [f32; 3]) -> bool {
-        let b = &self.boxes[id];
-        let gap = |a: usize| (b.lo[a] - p[a]).max(p[a] - b.hi[a]).max(0.0);
-        let (gx, gy, gz) = (gap(0), gap(1), gap(2));
-        (gx * gx + gy * gy + gz * gz) * (1.0 - BOX_MARGIN) >= b.max_d
-    }
-
-    /// Leaf `id`: update `d` with the new sample `p` and the leaf's maximum; returns whether it changed.
-    #[inline(always)]
-    fn update_leaf<const BITS_MIN: bool>(&mut self, id: usize, p: [f32; 3]) -> bool {
-        let link = self.links[id];
-        let (a, b) = (link.start as usize / LANES, link.end as usize / LANES);
-        let blocks = &mut self.blocks[a..b];
-        let bits = update_max_blocks::<BITS_MIN>(blocks, p);
-        // Leaves hold their points in input order: the first maximum has the lowest input index.
-        let pos = (LANES * a + first_with_bits_blocks(blocks, bits)) as u32;
-        let changed = bits != self.boxes[id].max_d.to_bits() || pos != link.max_pos;
-        self.boxes[id].max_d = f32::from_bits(bits);
-        self.links[id].max_pos = pos;
-        changed
-    }
-
-    /// Internal node `id`: its maximum from its children's (ties to the lowest input index).
-    #[inline(always)]
-    fn reduce(&mut self, id: usize) -> bool {
-        let link = self.links[id];
-        let (c0, c1) = (
-            link.first_child as usize,
-            (link.first_child + link.children) as usize,
-        );
-        let mut best = (self.boxes[c0].max_d, self.links[c0].max_pos);
-        for c in c0 + 1..c1 {
-            let (d, pos) = (self.boxes[c].max_d, self.links[c].max_pos);
-            if d > best.0 || (d == best.0 && self.order[pos as usize] < self.order[best.1 as usize])
-            {
-                best = (d, pos);
+        self.root_lo = nodes[0].lo;
+        self.root_hi = nodes[0].hi;
+        let mut bucket_of = vec![u32::MAX; nodes.len()];
+        let mut bucket_max = Vec::with_capacity(leaves.len());
+        for (i, nd) in nodes.iter().enumerate() {
+            if nd.children == 0 {
+                bucket_of[i] = self.buckets.len() as u32;
+                self.buckets
+                    .push((nd.start, nd.start + padded(nd.count()) as u32));
+                bucket_max.push(start_max[i]);
             }
         }
-        let changed = best.0.to_bits() != self.boxes[id].max_d.to_bits() || best.1 != link.max_pos;
-        self.boxes[id].max_d = best.0;
-        self.links[id].max_pos = best.1;
-        changed
+        let (d, pos, levels) = self.collapse(nodes, 0, &bucket_of, &bucket_max);
+        (self.root_d, self.root_pos, self.levels) = (d, pos, levels);
     }
 
-    /// One FPS step: update every node that the new sample `p` can change, then the maxima on the way up.
-    ///
-    /// Depth-first with an explicit stack: the leaves within reach are updated and the internal nodes
-    /// passed through are listed in pre-order; walking that list backwards reaches every node after all
-    /// of its descendants, so each recomputes its maximum only when a child's changed.
-    #[inline(always)]
-    fn step<const BITS_MIN: bool>(
+    /// Make the sampling node for binary node `id` and its subtree: its children are `id`'s, the one
+    /// with the most points replaced by its own children while they fit in [`WIDTH`] lanes. Bucket `b`
+    /// starts with the maximum `bucket_max[b]` (`d`, tree position). Returns the new node's maximum and
+    /// its levels (1 for a node of buckets only).
+    fn collapse(
         &mut self,
-        p: [f32; 3],
-        stack: &mut Vec<u32>,
-        passed: &mut Vec<u32>,
-        leaves: &mut Vec<u32>,
-    ) {
-        if self.skip(0, p) {
+        nodes: &[Node],
+        id: usize,
+        bucket_of: &[u32],
+        bucket_max: &[(f32, u32)],
+    ) -> (f32, u32, usize) {
+        let kids = |m: usize| {
+            let c0 = nodes[m].first_child as usize;
+            c0..c0 + nodes[m].children as usize
+        };
+        let mut members: Vec<usize> = if nodes[id].children == 0 {
+            vec![id]
+        } else {
+            kids(id).collect()
+        };
+        loop {
+            let room = WIDTH - members.len();
+            let widest = members
+                .iter()
+                .enumerate()
+                .filter(|&(_, &m)| nodes[m].children > 0 && nodes[m].children as usize - 1 <= room)
+                .max_by_key(|&(_, &m)| nodes[m].count())
+                .map(|(i, _)| i);
+            let Some(i) = widest else { break };
+            let m = members[i];
+            members.splice(i..=i, kids(m));
+        }
+        let me = self.wide.len();
+        self.wide.push(Wide::EMPTY);
+        let mut levels = 1;
+        for (lane, &m) in members.iter().enumerate() {
+            let (child, d, pos) = if nodes[m].children == 0 {
+                let b = bucket_of[m];
+                let (d, pos) = bucket_max[b as usize];
+                (BUCKET | b, d, pos)
+            } else {
+                let sub = self.wide.len() as u32;
+                let (d, pos, sub_levels) = self.collapse(nodes, m, bucket_of, bucket_max);
+                levels = levels.max(sub_levels + 1);
+                (sub, d, pos)
+            };
+            let w = &mut self.wide[me];
+            for ax in 0..3 {
+                w.lo[ax][lane] = nodes[m].lo[ax];
+                w.hi[ax][lane] = nodes[m].hi[ax];
+            }
+            w.child[lane] = child;
+            w.max_d[lane] = d;
+            w.max_pos[lane] = pos;
+            if child & BUCKET != 0 {
+                w.bucket_lanes |= 1 << lane;
+            }
+        }
+        self.wide[me].count = members.len() as u32;
+        let (d, pos) = self.summary(me);
+        (d, pos, levels)
+    }
+
+    /// Lanes of node `id` whose box is near enough to `p` that some point inside can get a smaller `d`
+    /// (bit per lane). The test is in `f32` with a relative margin above its rounding error
+    /// ([`BOX_MARGIN`]), so a skipped child is one whose points provably keep their `d`.
+    #[inline(always)]
+    fn near(&self, id: usize, p: [f32; 3]) -> u32 {
+        let w = &self.wide[id];
+        let mut mask = 0_u32;
+        for l in 0..WIDTH {
+            let gap = |a: usize| {
+                let below = w.lo[a][l] - p[a];
+                let above = p[a] - w.hi[a][l];
+                let g = if below > above { below } else { above };
+                if g > 0.0 {
+                    g
+                } else {
+                    0.0
+                }
+            };
+            let (gx, gy, gz) = (gap(0), gap(1), gap(2));
+            let far = (gx * gx + gy * gy + gz * gz) * (1.0 - BOX_MARGIN) >= w.max_d[l];
+            mask |= u32::from(!far) << l;
+        }
+        mask
+    }
+
+    /// Whether the root's box is too far from `p` for any point to change.
+    #[inline(always)]
+    fn root_far(&self, p: [f32; 3]) -> bool {
+        let gap = |a: usize| {
+            (self.root_lo[a] - p[a])
+                .max(p[a] - self.root_hi[a])
+                .max(0.0)
+        };
+        let (gx, gy, gz) = (gap(0), gap(1), gap(2));
+        (gx * gx + gy * gy + gz * gz) * (1.0 - BOX_MARGIN) >= self.root_d
+    }
+
+    /// Bucket `b`: update `d` with the new sample `p`; returns the bucket's new maximum (`d`, position).
+    #[inline(always)]
+    fn update_bucket<const BITS_MIN: bool>(&mut self, b: usize, p: [f32; 3]) -> (f32, u32) {
+        let (start, end) = self.buckets[b];
+        let (a, e) = (start as usize / LANES, end as usize / LANES);
+        // Buckets hold their points in input order: the first maximum has the lowest input index.
+        let (bits, first) = update_argmax_blocks::<BITS_MIN>(&mut self.blocks[a..e], p);
+        (f32::from_bits(bits), (LANES * a + first) as u32)
+    }
+
+    /// Node `id`'s maximum over its children (`d`, position; ties to the lowest input index).
+    #[inline(always)]
+    fn summary(&self, id: usize) -> (f32, u32) {
+        let w = &self.wide[id];
+        let mut best = 0_u32;
+        for l in 0..WIDTH {
+            best = best.max(w.max_d[l].to_bits());
+        }
+        let mut ties = 0_u32;
+        for l in 0..WIDTH {
+            ties |= u32::from(w.max_d[l].to_bits() == best) << l;
+        }
+        ties &= (1_u32 << w.count) - 1;
+        let mut lane = ties.trailing_zeros() as usize;
+        ties &= ties - 1;
+        while ties != 0 {
+            let other = ties.trailing_zeros() as usize;
+            ties &= ties - 1;
+            if self.order[w.max_pos[other] as usize] < self.order[w.max_pos[lane] as usize] {
+                lane = other;
+            }
+        }
+        (f32::from_bits(best), w.max_pos[lane])
+    }
+
+    /// One FPS step: update every bucket that the new sample `p` can change, and the maxima on the way
+    /// back up (a node only when a child's changed).
+    ///
+    /// Depth-first with an explicit stack of [`Frame`]s: a node's near lanes are found by one vector test
+    /// when it is entered (and the first blocks of its near buckets fetched), then visited in order; a
+    /// node left with a changed child recomputes its maximum into its parent's lane.
+    #[inline(always)]
+    fn step<const BITS_MIN: bool>(&mut self, p: [f32; 3], frames: &mut [Frame]) {
+        if self.root_far(p) {
             return;
         }
-        stack.clear();
-        passed.clear();
-        leaves.clear();
-        stack.push(0);
-        while let Some(id) = stack.pop() {
-            let id = id as usize;
-            let link = self.links[id];
-            if link.children == 0 {
-                // Updated after the walk: the box tests above read only their own node's maximum, which
-                // no leaf update of this step changes, so the order does not matter. Meanwhile the
-                // leaf's first block is fetched.
-                self.prefetch_block(link.start as usize / LANES);
-                leaves.push(id as u32);
+        frames[0] = self.enter(0, 0, p);
+        let mut top = 1;
+        while top > 0 {
+            let f = frames[top - 1];
+            if f.todo == 0 {
+                top -= 1;
+                if f.changed {
+                    let (d, pos) = self.summary(f.node as usize);
+                    if top == 0 {
+                        (self.root_d, self.root_pos) = (d, pos);
+                    } else {
+                        let parent = &mut frames[top - 1];
+                        parent.changed |= self.set_lane(parent.node, f.lane, d, pos);
+                    }
+                }
                 continue;
             }
-            passed.push(id as u32);
-            for c in link.first_child..link.first_child + link.children {
-                if !self.skip(c as usize, p) {
-                    stack.push(c);
-                }
+            let lane = f.todo.trailing_zeros();
+            frames[top - 1].todo &= f.todo - 1;
+            let child = self.wide[f.node as usize].child[lane as usize];
+            if child & BUCKET != 0 {
+                let (d, pos) = self.update_bucket::<BITS_MIN>((child & !BUCKET) as usize, p);
+                frames[top - 1].changed |= self.set_lane(f.node, lane, d, pos);
+            } else {
+                frames[top] = self.enter(child, lane, p);
+                top += 1;
             }
         }
-        for &id in leaves.iter() {
-            self.dirty[id as usize] = self.update_leaf::<BITS_MIN>(id as usize, p);
-        }
-        for &id in passed.iter().rev() {
-            let id = id as usize;
-            let link = self.links[id];
-            let kids = link.first_child as usize..(link.first_child + link.children) as usize;
-            if self.dirty[kids.clone()].iter().any(|&d| d) {
-                self.dirty[kids].fill(false);
-                self.dirty[id] = self.reduce(id);
-            }
-        }
-        self.dirty[0] = false;
     }
 
-    /// `k` samples, the first being the `start` given to [`BucketTree::build`]; input indices.
+    /// The frame for entering node `id` (hanging from its parent's lane `lane`); fetches the first block
+    /// of each near bucket meanwhile.
     #[inline(always)]
-    fn sample_generic<const BITS_MIN: bool>(&mut self, k: usize) -> Vec<i64> {
-        let mut out = Vec::with_capacity(k);
-        let mut stack = Vec::with_capacity(64);
-        let mut passed = Vec::with_capacity(self.links.len());
-        let mut leaves = Vec::with_capacity(self.links.len());
-        let mut pos = self.start_pos;
-        for i in 0..k {
-            out.push(i64::from(self.order[pos]));
-            if i + 1 == k {
-                break;
-            }
-            let p = self.point(pos);
-            self.step::<BITS_MIN>(p, &mut stack, &mut passed, &mut leaves);
-            pos = self.links[0].max_pos as usize;
+    fn enter(&self, id: u32, lane: u32, p: [f32; 3]) -> Frame {
+        let todo = self.near(id as usize, p);
+        let w = &self.wide[id as usize];
+        let mut buckets = todo & w.bucket_lanes;
+        while buckets != 0 {
+            let l = buckets.trailing_zeros() as usize;
+            buckets &= buckets - 1;
+            let b = (w.child[l] & !BUCKET) as usize;
+            self.prefetch_block(self.buckets[b].0 as usize / LANES);
         }
+        Frame {
+            node: id,
+            todo,
+            lane,
+            changed: false,
+        }
+    }
+
+    /// Store a child's new maximum in lane `lane` of node `id`; returns whether it changed.
+    #[inline(always)]
+    fn set_lane(&mut self, id: u32, lane: u32, d: f32, pos: u32) -> bool {
+        let w = &mut self.wide[id as usize];
+        let l = lane as usize;
+        let changed = d.to_bits() != w.max_d[l].to_bits() || pos != w.max_pos[l];
+        w.max_d[l] = d;
+        w.max_pos[l] = pos;
+        changed
+    }
+
+    /// `k` samples from input point `start` of `points` (the cloud the tree was built on, with `start`'s
+    /// coordinates as `first` or none); input indices.
+    #[inline(always)]
+    fn sample_generic<const BITS_MIN: bool>(
+        &mut self,
+        points: &[f32],
+        k: usize,
+        start: usize,
+    ) -> Vec<i64> {
+        let mut out = Vec::with_capacity(k);
+        let mut frames = vec![Frame::default(); self.levels];
+        // Samples are kept as tree positions (their coordinates are next to their `d`, often still in
+        // cache) and turned into input indices at the end.
+        let mut picked: Vec<u32> = Vec::with_capacity(k);
+        for i in 1..k {
+            if i > 1 || !self.first_taken {
+                let p = match picked.last() {
+                    Some(&pos) => self.point(pos as usize),
+                    None => [
+                        points[3 * start],
+                        points[3 * start + 1],
+                        points[3 * start + 2],
+                    ],
+                };
+                self.step::<BITS_MIN>(p, &mut frames);
+            }
+            picked.push(self.root_pos);
+        }
+        out.push(start as i64);
+        out.extend(
+            picked
+                .iter()
+                .map(|&pos| i64::from(self.order[pos as usize])),
+        );
         out
     }
 
     /// [`BucketTree::sample_generic`] compiled for the current [`crate::isa::Level`] (the whole loop, so
     /// the distance kernel inlines into the traversal).
-    fn sample(mut self, k: usize) -> Vec<i64> {
+    fn sample(mut self, points: &[f32], k: usize, start: usize) -> Vec<i64> {
         #[cfg(target_arch = "x86_64")]
         {
             #[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2")]
-            fn avx512(t: &mut BucketTree, k: usize) -> Vec<i64> {
-                t.sample_generic::<false>(k)
+            fn avx512(t: &mut BucketTree, points: &[f32], k: usize, start: usize) -> Vec<i64> {
+                t.sample_generic::<false>(points, k, start)
             }
             #[target_feature(enable = "avx2")]
-            fn avx2(t: &mut BucketTree, k: usize) -> Vec<i64> {
-                t.sample_generic::<true>(k)
+            fn avx2(t: &mut BucketTree, points: &[f32], k: usize, start: usize) -> Vec<i64> {
+                t.sample_generic::<true>(points, k, start)
             }
             match crate::isa::current() {
                 // SAFETY: `current()` never exceeds what the CPU supports.
-                crate::isa::Level::Avx512 => return unsafe { avx512(&mut self, k) },
+                crate::isa::Level::Avx512 => return unsafe { avx512(&mut self, points, k, start) },
                 // SAFETY: as above.
-                crate::isa::Level::Avx2 => return unsafe { avx2(&mut self, k) },
+                crate::isa::Level::Avx2 => return unsafe { avx2(&mut self, points, k, start) },
                 crate::isa::Level::Baseline => {}
             }
         }
-        self.sample_generic::<false>(k)
+        self.sample_generic::<false>(points, k, start)
     }
 }
 
@@ -1165,17 +1503,40 @@ mod tests {
         );
         let s = scan(&pts);
         assert_eq!(s.valid, 6001);
-        let tree = BucketTree::build(&pts, s.lo, s.hi, 0);
-        let biggest = tree
-            .links
-            .iter()
-            .filter(|l| l.children == 0)
-            .map(|l| l.end - l.start)
-            .max()
-            .unwrap();
+        let tree = BucketTree::build(&pts, &s, None);
+        let biggest = tree.buckets.iter().map(|&(a, b)| b - a).max().unwrap();
         assert!(
             (biggest as usize) <= OVERFULL * LEAF_SIZE + LANES,
             "largest leaf {biggest}"
+        );
+    }
+
+    #[test]
+    fn a_sampling_tree_of_several_levels_is_exact_with_and_without_ties() {
+        // 70 000 points make about 300 buckets: more than one node of WIDTH lanes holds, so the walk
+        // passes through three levels. Quantised to a 24³ lattice, most distances tie, which the
+        // maxima carried up the levels must resolve to the lowest input index.
+        let pts = cloud(70_000, 31);
+        let s = scan(&pts);
+        let tree = BucketTree::build(&pts, &s, None);
+        assert!(
+            tree.buckets.len() > WIDTH * WIDTH,
+            "{} buckets",
+            tree.buckets.len()
+        );
+        assert!(tree.levels >= 3, "{} levels", tree.levels);
+        assert!(tree
+            .wide
+            .iter()
+            .all(|w| (1..=WIDTH as u32).contains(&w.count)));
+        assert_eq!(
+            farthest_point_sampling(&pts, 300, 12_345, Method::Bucket, false).unwrap(),
+            textbook(&pts, 300, 12_345)
+        );
+        let lattice: Vec<f32> = pts.iter().map(|v| (v * 24.0).floor()).collect();
+        assert_eq!(
+            farthest_point_sampling(&lattice, 300, 5, Method::Bucket, false).unwrap(),
+            textbook(&lattice, 300, 5)
         );
     }
 
@@ -1228,10 +1589,10 @@ mod tests {
     fn every_leaf_is_padded_and_holds_its_points_in_input_order() {
         let pts = cloud(20_000, 21);
         let s = scan(&pts);
-        let tree = BucketTree::build(&pts, s.lo, s.hi, 0);
+        let tree = BucketTree::build(&pts, &s, None);
         let mut seen = vec![false; 20_000];
-        for l in tree.links.iter().filter(|l| l.children == 0) {
-            let (a, b) = (l.start as usize, l.end as usize);
+        for &(a, b) in &tree.buckets {
+            let (a, b) = (a as usize, b as usize);
             assert_eq!((b - a) % LANES, 0);
             let real: Vec<u32> = tree.order[a..b]
                 .iter()
