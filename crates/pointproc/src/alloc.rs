@@ -89,7 +89,9 @@ impl ReuseAlloc {
     }
 
     fn take(&self, class: usize, block: usize) -> *mut u8 {
-        for slot in &self.slots[class] {
+        // From the last slot down (parking fills from the first up): the block freed last, likely still
+        // in cache, is reused first.
+        for slot in self.slots[class].iter().rev() {
             let p = slot.swap(ptr::null_mut(), Ordering::Acquire);
             if !p.is_null() {
                 self.parked.fetch_sub(block, Ordering::Relaxed);

@@ -9,12 +9,13 @@
 //!
 //! * [`Method::Vanilla`] is that definition, one pass over the cloud per sample: the reference path.
 //! * [`Method::Bucket`] sorts the cloud into buckets of at most a few hundred points (a counting sort
-//!   by Morton-ordered grid cell, with a binary tree over the cell ranges) and keeps, per node, its
-//!   bounding box and the exact maximum of `d` inside it (in the spirit of QuickFPS, Han et al. 2023).
-//!   A node is skipped when its box is so far from the new sample that no point inside can get closer to
-//!   it than its current `d` (checked with a margin larger than `f32` rounding, so skipping never
-//!   changes a value). The maximum at the root is the next sample, so the result is identical to the
-//!   vanilla path, while late samples touch only a few buckets.
+//!   by Morton-ordered grid cell, with a binary tree over the cell ranges), collapses that tree into
+//!   nodes of up to 16 children, and keeps, per child, its bounding box and the exact maximum of `d`
+//!   inside it (in the spirit of QuickFPS, Han et al. 2023). A child is skipped when its box is so far
+//!   from the new sample that no point inside can get closer to it than its current `d` (checked with a
+//!   margin larger than `f32` rounding, so skipping never changes a value); one vector test decides for
+//!   all 16 children of a node. The maximum at the root is the next sample, so the result is identical
+//!   to the vanilla path, while late samples touch only a few buckets.
 //!
 //! The hot loops are compiled for AVX-512, AVX2 and baseline x86-64 and the best one is picked at run
 //! time (see [`crate::isa`]), so a wheel built on any machine runs at full speed on machines with and
