@@ -420,6 +420,8 @@ impl Node {
 
 /// Children per node of the sampling tree.
 const WIDTH: usize = 16;
+// Lane masks are `u32` with a spare bit (`1 << count` must not overflow).
+const _: () = assert!(WIDTH < 32);
 /// Marks a child that is a bucket (a leaf); the other bits are its index in [`BucketTree::buckets`].
 const BUCKET: u32 = 1 << 31;
 
