@@ -185,6 +185,16 @@ def _bad_pose() -> NDArray[np.float64]:
             "box: empty",
         ),
         (np.zeros((4, 4), np.uint16), K, np.eye(4), {"box": ([0, 0], [1, 1])}, ValueError, "box lo"),
+        (np.zeros((4, 4), np.uint16), np.diag([1e-38, 500.0, 1.0]), np.eye(4), {}, ValueError, "too oblique"),
+        (np.zeros((4, 4), np.uint16), K, np.eye(4), {"max_depth": 1e13}, ValueError, "max_depth"),
+        (
+            np.zeros((4, 4), np.uint16),
+            K,
+            np.array([[1.0, 0, 0, 2e12], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+            {},
+            ValueError,
+            "translation",
+        ),
         (
             np.zeros((4, 4), np.uint16),
             K,

@@ -10,7 +10,7 @@ use std::mem::MaybeUninit;
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::geometry::{Aabb, Intrinsics, Pose};
+use crate::geometry::{Aabb, Intrinsics, Pose, MAX_COORD, MAX_SLOPE};
 use crate::pool;
 
 /// Depth samples of one image, row-major.
@@ -62,6 +62,11 @@ impl Filter {
                 "min_depth/max_depth: expected finite 0 <= min_depth < max_depth, got {min_depth}, {max_depth}"
             )));
         }
+        if max_depth > MAX_COORD {
+            return Err(Error::value(format!(
+                "max_depth: expected at most {MAX_COORD:e} m, got {max_depth}"
+            )));
+        }
         Ok(Filter {
             min_depth: min_depth as f32,
             max_depth: max_depth as f32,
@@ -71,7 +76,9 @@ impl Filter {
 }
 
 impl<'a> DepthFrame<'a> {
-    /// Validate sizes and the depth scale.
+    /// Validate sizes, the depth scale, and that the rays of the image are not too oblique for `f32`
+    /// (slopes within [`MAX_SLOPE`]: a focal length of, say, 1e-38 px is refused here rather than
+    /// turning valid pixels into infinite points).
     pub fn new(
         depth: DepthImage<'a>,
         width: usize,
@@ -100,6 +107,18 @@ impl<'a> DepthFrame<'a> {
         if matches!(depth, DepthImage::F32(_)) && (depth_scale - 1.0).abs() > 1e-12 {
             return Err(Error::value(format!(
                 "depth_scale: float32 depth is in metres and needs depth_scale=1.0, got {depth_scale}"
+            )));
+        }
+        let k = intrinsics;
+        let reach = |c: f64, n: usize| c.abs().max((n as f64 - 1.0 - c).abs());
+        let slope_x = reach(k.cx, width) / k.fx;
+        let slope_y = reach(k.cy, height) / k.fy;
+        let slope_skew = k.skew.abs() * slope_y / k.fx;
+        if !(slope_x <= MAX_SLOPE && slope_y + slope_skew <= MAX_SLOPE) {
+            return Err(Error::value(format!(
+                "K: the rays of a {height}x{width} image are too oblique (|x/z| up to {slope_x:e}, |y/z| up to \
+                 {:e}; at most {MAX_SLOPE:e}): check fx, fy, cx, cy and the skew",
+                slope_y + slope_skew
             )));
         }
         Ok(DepthFrame {
@@ -548,5 +567,55 @@ mod tests {
         let dz = vec![1.0_f32; 10];
         assert!(DepthFrame::new(DepthImage::F32(&dz), 5, 2, k(), Pose::identity(), 0.001).is_err());
         assert!(Filter::new(1.0, 0.5, None).is_err());
+    }
+
+    #[test]
+    fn refuses_what_would_overflow_f32() {
+        // A focal length of 1e-38 px makes every ray infinite in f32: refused, with the reason.
+        let tiny =
+            Intrinsics::from_matrix(&[1e-38, 0.0, 3.5, 0.0, 500.0, 2.5, 0.0, 0.0, 1.0]).unwrap();
+        let depth = vec![1000_u16; 10];
+        let err = DepthFrame::new(DepthImage::U16(&depth), 5, 2, tiny, Pose::identity(), 0.001)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("too oblique"), "{err}");
+        let skewed =
+            Intrinsics::from_matrix(&[500.0, 1e300, 3.5, 0.0, 500.0, 2.5, 0.0, 0.0, 1.0]).unwrap();
+        assert!(DepthFrame::new(
+            DepthImage::U16(&depth),
+            5,
+            2,
+            skewed,
+            Pose::identity(),
+            0.001
+        )
+        .is_err());
+        // Depths and translations beyond 1e12 m.
+        assert!(Filter::new(0.0, 1e13, None).is_err());
+        let mut far = [
+            1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        far[3] = -2e12;
+        assert!(Pose::from_matrix(&far)
+            .unwrap_err()
+            .to_string()
+            .contains("translation"));
+        // At the limits every valid pixel is still a finite point.
+        far[3] = -1e12;
+        let wide =
+            Intrinsics::from_matrix(&[1e-12, 0.0, 3.5, 0.0, 1e-12, 2.5, 0.0, 0.0, 1.0]).unwrap();
+        let frame = DepthFrame::new(
+            DepthImage::U16(&depth),
+            5,
+            2,
+            wide,
+            Pose::from_matrix(&far).unwrap(),
+            1e3,
+        )
+        .unwrap();
+        let filter = Filter::new(0.0, 1e12, None).unwrap();
+        let cloud = compact(&[frame], &filter);
+        assert_eq!(cloud.pixels.len(), 10);
+        assert!(cloud.points.iter().all(|v| v.is_finite()));
     }
 }

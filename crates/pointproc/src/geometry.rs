@@ -50,12 +50,19 @@ pub struct Pose {
     pub t: [f64; 3],
 }
 
+/// Largest translation component and depth, in metres, the kernels accept. With the ray slopes bounded
+/// too ([`MAX_SLOPE`]) every world coordinate stays far inside the `f32` range (below ~1e28), so a
+/// valid pixel never turns into an infinite or NaN point.
+pub const MAX_COORD: f64 = 1e12;
+/// Largest ray slope `|x/z|`, `|y/z|` over an image (a field of view short of 180° by 1e-13 rad).
+pub const MAX_SLOPE: f64 = 1e15;
+
 /// Tolerance of the orthonormality test on `R` (max abs entry of `RᵀR − I`, and `|det R − 1|`).
 pub const ORTHONORMAL_TOL: f64 = 1e-4;
 
 impl Pose {
     /// Validate a row-major 4×4 homogeneous matrix: finite, orthonormal rotation with det +1, last row
-    /// `[0, 0, 0, 1]`.
+    /// `[0, 0, 0, 1]`, translation within ±[`MAX_COORD`].
     pub fn from_matrix(m: &[f64; 16]) -> Result<Self> {
         if m.iter().any(|v| !v.is_finite()) {
             return Err(Error::value(
@@ -85,10 +92,13 @@ impl Pose {
                 "T_world_cam: the rotation block is not orthonormal with det +1 (max |RᵀR−I| = {worst:.3e}, det = {det:.6})"
             )));
         }
-        Ok(Pose {
-            r,
-            t: [m[3], m[7], m[11]],
-        })
+        let t = [m[3], m[7], m[11]];
+        if t.iter().any(|v| v.abs() > MAX_COORD) {
+            return Err(Error::value(format!(
+                "T_world_cam: expected a translation within ±{MAX_COORD:e} m, got {t:?}"
+            )));
+        }
+        Ok(Pose { r, t })
     }
 
     /// The identity pose.
