@@ -494,9 +494,7 @@ struct BucketTree {
     wide: Vec<Wide>,
     /// Per bucket: its padded range of tree positions (`start` a multiple of [`LANES`]).
     buckets: Vec<(u32, u32)>,
-    /// The root's box and maximum (`d` and its tree position).
-    root_lo: [f32; 3],
-    root_hi: [f32; 3],
+    /// The root's maximum (`d` and its tree position).
     root_d: f32,
     root_pos: u32,
     /// Nodes on the longest path from the root (the walk's stack depth).
@@ -1003,8 +1001,6 @@ impl BucketTree {
             order,
             wide: Vec::new(),
             buckets: Vec::new(),
-            root_lo: [0.0; 3],
-            root_hi: [0.0; 3],
             root_d: 0.0,
             root_pos: 0,
             levels: 0,
@@ -1143,8 +1139,6 @@ impl BucketTree {
                 nodes[i].hi = hi;
             }
         }
-        self.root_lo = nodes[0].lo;
-        self.root_hi = nodes[0].hi;
         let mut bucket_of = vec![u32::MAX; nodes.len()];
         let mut bucket_max = Vec::with_capacity(leaves.len());
         for (i, nd) in nodes.iter().enumerate() {
@@ -1247,18 +1241,6 @@ impl BucketTree {
         mask
     }
 
-    /// Whether the root's box is too far from `p` for any point to change.
-    #[inline(always)]
-    fn root_far(&self, p: [f32; 3]) -> bool {
-        let gap = |a: usize| {
-            (self.root_lo[a] - p[a])
-                .max(p[a] - self.root_hi[a])
-                .max(0.0)
-        };
-        let (gx, gy, gz) = (gap(0), gap(1), gap(2));
-        (gx * gx + gy * gy + gz * gz) * (1.0 - BOX_MARGIN) >= self.root_d
-    }
-
     /// Bucket `b`: update `d` with the new sample `p`; returns the bucket's new maximum (`d`, position).
     #[inline(always)]
     fn update_bucket<const BITS_MIN: bool>(&mut self, b: usize, p: [f32; 3]) -> (f32, u32) {
@@ -1302,9 +1284,7 @@ impl BucketTree {
     /// node left with a changed child recomputes its maximum into its parent's lane.
     #[inline(always)]
     fn step<const BITS_MIN: bool>(&mut self, p: [f32; 3], frames: &mut [Frame]) {
-        if self.root_far(p) {
-            return;
-        }
+        // A sample that can change nothing finds no near lane at the root and ends here.
         frames[0] = self.enter(0, 0, p);
         let mut top = 1;
         while top > 0 {
