@@ -90,3 +90,50 @@ def test_config_and_cli_errors(tmp_path: Path) -> None:
     assert not (tmp_path / "d").exists()  # nothing was written
     with pytest.raises(SystemExit):
         cli.main(["sim-demos", "--task", "fold", "--episodes", "1", "--out", str(tmp_path / "e")])
+
+
+def test_grasp_jitter_offsets_the_grasp_and_the_expert_corrects_it() -> None:
+    """With ``grasp_jitter`` the expert grasps off-centre (seeded per scene, inside the disc); the peg stays
+    off-centre in the hand along the fingers' sliding axis, and the placement still succeeds."""
+    from metadp_deploy.sim.env import TwinEnv, execute_keypose
+    from metadp_deploy.sim.world import pose_to_matrix
+
+    with TwinEnv("peg-insertion") as env:
+        task = env.task
+        env.reset(seed=4)
+        assert np.array_equal(task.grasp_offset(), np.zeros(2))  # off by default
+        task.grasp_jitter = 0.008
+        offsets = []
+        for seed in (4, 5):
+            env.reset(seed=seed)
+            offsets.append(task.grasp_offset())
+        assert np.array_equal(task.grasp_offset(), offsets[1])  # a function of the scene
+        assert not np.allclose(offsets[0], offsets[1])
+        assert all(0 < np.linalg.norm(o) <= 0.008 for o in offsets)
+        env.reset(seed=6)
+        offset = task.grasp_offset()
+        in_hand = None
+        for kp in task.expert():
+            execute_keypose(env.robot, kp, lambda state: None)
+            if kp.label == "raise":
+                T_tcp = task.plant.fk(task.plant.joint_positions())
+                T_peg = pose_to_matrix(task.world.body_pose(task.bodies["peg"]))
+                in_hand = T_peg[:3, 3] - T_tcp[:3, 3]
+        assert in_hand is not None
+        # the fingers close along the world y axis at yaw 0: x stays off by the jitter, y is centred
+        assert abs(in_hand[0] + offset[0]) < 1e-3 and abs(in_hand[1]) < abs(offset[1]) + 2e-3
+        assert task.success()
+    task.grasp_jitter = -1.0
+    with pytest.raises(ValueError, match="grasp_jitter"):
+        task.grasp_offset()
+
+
+def test_grasp_jitter_is_validated(tmp_path: Path) -> None:
+    from metadp_deploy import cli
+
+    with pytest.raises(ValueError, match="grasp_jitter"):
+        DemoConfig(task="peg-insertion", out=tmp_path, episodes=1, grasp_jitter=0.05)
+    args = ["sim-demos", "--task", "peg-insertion", "--episodes", "1", "--out", str(tmp_path / "x")]
+    assert cli.main([*args, "--grasp-jitter", "25"]) == 2
+    assert cli.main([*args, "--grasp-jitter", "nan"]) == 2
+    assert not (tmp_path / "x").exists()

@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from pathlib import Path
 
+from metadp_deploy.commands import UsageError
 from metadp_deploy.commands.options import add_json
 
 HELP = "generate scripted expert demonstrations of a twin task into an episode store (needs the sim extra)"
@@ -39,6 +41,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-attempts-factor", type=float, default=2.0, help="give up after episodes x this many indices"
     )
+    parser.add_argument(
+        "--grasp-jitter",
+        type=float,
+        default=0.0,
+        metavar="MM",
+        help="the expert grasps up to MM millimetres off the object's centre (seeded per episode), so the "
+        "demonstrations show off-centre grasps and the placement correcting them (0 to 20; default 0)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_json(parser, "the report")
 
@@ -57,6 +67,8 @@ def main(args: argparse.Namespace) -> int:
             raise ValueError(
                 f"--variation: task {args.task!r} has variations 0..{nvar - 1}, got {args.variation}"
             )
+    if not (math.isfinite(args.grasp_jitter) and 0.0 <= args.grasp_jitter <= 20.0):
+        raise UsageError(f"--grasp-jitter: expected 0 to 20 millimetres, got {args.grasp_jitter}")
     cfg = DemoConfig(
         task=args.task,
         robot=args.robot,
@@ -69,6 +81,7 @@ def main(args: argparse.Namespace) -> int:
         image_every=args.image_every,
         depth=args.depth,
         max_attempts_factor=args.max_attempts_factor,
+        grasp_jitter=args.grasp_jitter / 1000.0,
     )
     report = generate_demos(cfg, progress=not args.no_progress)
     total = report.written + report.skipped

@@ -48,6 +48,9 @@ class DemoConfig:
         image_every: also render every N control frames (0: keyframes only).
         depth: ``"uint16"`` (mm) or ``"float32"`` (m).
         max_attempts_factor: give up after ``ceil(episodes * factor)`` indices.
+        grasp_jitter: the expert grasps up to this far off the object's centre, metres (uniform in a disc,
+            seeded per episode; :meth:`metadp_deploy.sim.tasks.base.Task.grasp_offset`), so that the
+            demonstrations show off-centre grasps and the placement that corrects them. 0: centred grasps.
     """
 
     task: str
@@ -61,6 +64,7 @@ class DemoConfig:
     image_every: int = 0
     depth: str = "uint16"
     max_attempts_factor: float = 2.0
+    grasp_jitter: float = 0.0
 
     def __post_init__(self) -> None:
         from metadp_deploy.sim.tasks.registry import TASK_ROBOTS
@@ -81,6 +85,8 @@ class DemoConfig:
             raise ValueError(f"image_every: expected >= 0, got {self.image_every}")
         if self.depth not in ("uint16", "float32"):
             raise ValueError(f"depth: expected 'uint16' or 'float32', got {self.depth!r}")
+        if not (math.isfinite(self.grasp_jitter) and 0.0 <= self.grasp_jitter <= 0.02):
+            raise ValueError(f"grasp_jitter: expected 0 to 0.02 m, got {self.grasp_jitter!r}")
         if not self.max_attempts_factor >= 1.0:
             raise ValueError(f"max_attempts_factor: expected >= 1, got {self.max_attempts_factor}")
 
@@ -122,6 +128,7 @@ def run_one(cfg: DemoConfig, index: int) -> tuple[int, bool, str | None]:
     with TwinEnv(cfg.task, robot=cfg.robot, rig=cfg.rig) as env:
         nvar = env.task.num_variations
         variation = cfg.variation if cfg.variation is not None else index % nvar
+        env.task.grasp_jitter = cfg.grasp_jitter
         env.reset(cfg.seed * 1_000_003 + index, variation)
         result = env.run_expert(images=True, image_every=cfg.image_every)
         if not result.success:
@@ -182,6 +189,7 @@ def generate_demos(cfg: DemoConfig, *, progress: bool = True) -> DemoReport:
                 "seed": cfg.seed,
                 "variation": cfg.variation,
                 "rig": cfg.rig,
+                "grasp_jitter": cfg.grasp_jitter,
             }
             atomic_write_text(manifest_path, json.dumps(manifest, indent=1, sort_keys=True))
             logger.info("episode %d failed (dropped): %s", index, error)

@@ -86,6 +86,10 @@ class Task(abc.ABC):
         self.bodies: dict[str, int] = {}
         self.variation = 0
         self.seed = 0
+        #: expert grasp jitter, metres: the expert grasps up to this far (uniform in a disc) off the object's
+        #: centre, so that demonstrations show the object held off-centre and the expert's placement
+        #: correcting it (demonstration generation only; 0 everywhere else)
+        self.grasp_jitter = 0.0
         self._reset_done = False
 
     # ---- scene ----------------------------------------------------------------------------------------
@@ -189,6 +193,21 @@ class Task(abc.ABC):
                 f"could not place {n} objects {min_dist} m apart in {lo.tolist()}..{hi.tolist()}"
             )
         return out
+
+    def grasp_offset(self) -> NDArray[np.float64]:
+        """The expert's grasp offset of this episode, ``(2,)`` metres in the world's x and y.
+
+        Zero unless :attr:`grasp_jitter` is set; otherwise drawn uniformly in a disc of that radius from the
+        episode's seed and variation (the same scene gives the same offset).
+        """
+        if not math.isfinite(self.grasp_jitter) or self.grasp_jitter < 0:
+            raise ValueError(f"grasp_jitter: expected a distance >= 0 in metres, got {self.grasp_jitter!r}")
+        if self.grasp_jitter == 0.0:
+            return np.zeros(2)
+        rng = np.random.default_rng([self.seed, self.variation, 104729])
+        r = self.grasp_jitter * math.sqrt(float(rng.uniform()))
+        a = float(rng.uniform(-math.pi, math.pi))
+        return np.array([r * math.cos(a), r * math.sin(a)])
 
     def _require_reset(self) -> None:
         if not self._reset_done:

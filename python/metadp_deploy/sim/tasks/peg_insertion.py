@@ -113,7 +113,8 @@ class PegInsertion(Task):
         )
 
     def expert(self) -> Iterator[Keypose]:
-        """Pre-grasp, grasp, raise, pre-release, release; the release corrects the measured grasp offset."""
+        """Pre-grasp, grasp (off-centre by :meth:`grasp_offset`), raise, pre-release, release; the release
+        corrects the measured grasp offset."""
         self._require_reset()
         w = self.world
         peg = w.body_pose(self.bodies["peg"])
@@ -121,15 +122,16 @@ class PegInsertion(Task):
         top = peg[2] + PEG_LENGTH / 2
         yaw = 0.0  # any yaw grips a cylinder
         grasp_z = top - GRASP_BELOW_TOP
-        yield Keypose(self.stage_label(0), top_down((peg[0], peg[1], SAFE_Z - 0.04), yaw), True, speed=0.3)
+        gx, gy = peg[:2] + self.grasp_offset()
+        yield Keypose(self.stage_label(0), top_down((gx, gy, SAFE_Z - 0.04), yaw), True, speed=0.3)
         yield Keypose(
             self.stage_label(1),
-            top_down((peg[0], peg[1], grasp_z), yaw),
+            top_down((gx, gy, grasp_z), yaw),
             False,
             speed=0.12,
             gripper_force=60.0,
         )
-        yield Keypose(self.stage_label(2), top_down((peg[0], peg[1], SAFE_Z), yaw), False, speed=0.2)
+        yield Keypose(self.stage_label(2), top_down((gx, gy, SAFE_Z), yaw), False, speed=0.2)
         # measured peg pose in the TCP frame after the lift: place the peg's axis, not the TCP, over the hole
         T_tcp = self.plant.fk(self.plant.joint_positions())
         T_peg = pose_to_matrix(w.body_pose(self.bodies["peg"]))

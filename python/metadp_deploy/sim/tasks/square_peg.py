@@ -104,23 +104,23 @@ class SquarePeg(Task):
         )
 
     def expert(self) -> Iterator[Keypose]:
-        """Grasp across the ring, carry it over the target peg aligned to it, lower it on and open."""
+        """Grasp across the ring (off-centre by :meth:`grasp_offset`), carry it over the target peg aligned to
+        it, lower it on and open."""
         self._require_reset()
         w = self.world
         ring = w.body_pose(self.bodies["ring"])
         ring_yaw = body_yaw(ring)
         grasp_z = ring[2] + 0.002
-        yield Keypose(
-            self.stage_label(0), top_down((ring[0], ring[1], grasp_z + 0.1), ring_yaw), True, speed=0.35
-        )
+        gx, gy = ring[:2] + self.grasp_offset()
+        yield Keypose(self.stage_label(0), top_down((gx, gy, grasp_z + 0.1), ring_yaw), True, speed=0.35)
         yield Keypose(
             self.stage_label(1),
-            top_down((ring[0], ring[1], grasp_z), ring_yaw),
+            top_down((gx, gy, grasp_z), ring_yaw),
             False,
             speed=0.15,
             gripper_force=40.0,
         )
-        yield Keypose(self.stage_label(2), top_down((ring[0], ring[1], SAFE_Z), ring_yaw), False, speed=0.3)
+        yield Keypose(self.stage_label(2), top_down((gx, gy, SAFE_Z), ring_yaw), False, speed=0.3)
         peg = w.body_pose(self.bodies[f"peg{self.target_slot}"])
         T_tcp = self.plant.fk(self.plant.joint_positions())
         T_ring = pose_to_matrix(w.body_pose(self.bodies["ring"]))
