@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from metadp_deploy.motion import IKError, PandaKinematics, URKinematics, kinematics_for, plan_linear
+from metadp_deploy.motion.ik import ur_ik_candidates
 from metadp_deploy.motion.rotations import pose_to_matrix, quat_from_rotvec
 
 Q_UR = np.array([0.1, -1.2, 1.3, -1.5, -1.4, 0.3])
@@ -71,7 +72,7 @@ def test_ur3_wrist_singular_target_is_refused() -> None:
 def test_ur3_branch_switch_is_refused() -> None:
     k = URKinematics("ur3", max_joint_step=10.0)
     # The same TCP pose reached with the elbow flipped: the solver must not jump to it.
-    sols = [np.asarray(s) for s in k._mod.inverse_kinematics(k.flange(Q_UR))]
+    sols = list(ur_ik_candidates(k.dh, k.flange(Q_UR)))
     other = next(s for s in sols if np.sign(math.sin(s[2])) != np.sign(math.sin(Q_UR[2])))
     target = k.forward(Q_UR)
     # Starting from a configuration on the other branch, the closest solution is on that branch: fine.

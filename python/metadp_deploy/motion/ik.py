@@ -19,6 +19,7 @@ tool transform ``T_flange_tcp`` (flange → TCP), both ``(4, 4)``.
 from __future__ import annotations
 
 import abc
+import dataclasses
 import math
 from typing import Literal
 
@@ -35,7 +36,18 @@ from metadp_deploy.motion.rotations import (
 
 F64 = NDArray[np.float64]
 
-__all__ = ["ArmKinematics", "IKError", "PandaKinematics", "URKinematics", "kinematics_for"]
+__all__ = [
+    "UR3_DH",
+    "ArmKinematics",
+    "DHParameters",
+    "IKError",
+    "PandaKinematics",
+    "URKinematics",
+    "kinematics_for",
+    "refine_ur_ik",
+    "ur_closest_ik",
+    "ur_ik_candidates",
+]
 
 TWO_PI = 2.0 * math.pi
 
@@ -186,14 +198,286 @@ def _orthonormal(r: F64) -> F64:
 
 # ---- UR ---------------------------------------------------------------------------------------------------
 
-_UR_MODELS = ("ur3", "ur3e", "ur5", "ur5e", "ur10", "ur10e")
+_UR_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class DHParameters:
+    """Standard Denavit-Hartenberg table of a 6-joint UR arm, as the controller reports it.
+
+    Row ``i`` (joint ``i + 1``) is ``Rz(q_i + theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``; the product of the six
+    rows is the flange pose in the controller's ``base`` frame. A nominal table has the UR structure
+    (``d2 = d3 = 0``, ``a1 = a4 = a5 = a6 = 0``, ``alpha = (π/2, 0, 0, π/2, -π/2, 0)``, ``theta = 0``); a
+    factory-calibrated one (primary-interface KinematicsInfo) departs from it by millimetres and milliradians.
+
+    Attributes:
+        d: ``(6,)`` link offsets, metres.
+        a: ``(6,)`` link lengths, metres.
+        alpha: ``(6,)`` link twists, rad.
+        theta: ``(6,)`` joint angle offsets, rad.
+    """
+
+    d: tuple[float, ...]
+    a: tuple[float, ...]
+    alpha: tuple[float, ...] = _UR_ALPHA
+    theta: tuple[float, ...] = (0.0,) * 6
+
+    def __post_init__(self) -> None:
+        for name in ("d", "a", "alpha", "theta"):
+            raw = getattr(self, name)
+            try:
+                values = tuple(float(v) for v in raw)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"DH {name}: expected 6 numbers, got {raw!r}") from exc
+            if len(values) != 6 or not all(math.isfinite(v) for v in values):
+                raise ValueError(f"DH {name}: expected 6 finite numbers, got {list(values)}")
+            object.__setattr__(self, name, values)
+
+    @classmethod
+    def nominal(cls, model: str = "ur3") -> DHParameters:
+        """The nominal table of ``model`` (``"ur3"``, ``"ur3e"``, ``"ur5"``, ``"ur5e"``, ``"ur10"``, ...)."""
+        if model not in _UR_NOMINAL:
+            raise ValueError(f"model: expected one of {sorted(_UR_NOMINAL)}, got {model!r}")
+        return _UR_NOMINAL[model]
+
+    def perturbed(
+        self, *, d: ArrayLike = 0.0, a: ArrayLike = 0.0, alpha: ArrayLike = 0.0, theta: ArrayLike = 0.0
+    ) -> DHParameters:
+        """This table plus deltas (each a scalar or ``(6,)``; metres for ``d``/``a``, rad for the angles)."""
+
+        def add(base: tuple[float, ...], delta: ArrayLike) -> tuple[float, ...]:
+            return tuple(float(v) for v in np.asarray(base) + np.broadcast_to(np.asarray(delta, float), (6,)))
+
+        return DHParameters(add(self.d, d), add(self.a, a), add(self.alpha, alpha), add(self.theta, theta))
+
+    @property
+    def has_nominal_structure(self) -> bool:
+        """True when the closed-form IK is exact for this table (see the class docstring)."""
+        zero = (self.d[1], self.d[2], self.a[0], self.a[3], self.a[4], self.a[5], *self.theta)
+        return all(abs(v) < 1e-12 for v in zero) and all(
+            abs(x - y) < 1e-12 for x, y in zip(self.alpha, _UR_ALPHA, strict=True)
+        )
+
+    def frames(self, q: F64) -> F64:
+        """``(6, 4, 4)`` DH frames 1..6 (the last: the flange) in the base frame for joints ``q`` (6,) rad."""
+        out = np.empty((6, 4, 4))
+        t = np.eye(4)
+        for i in range(6):
+            t = t @ _dh_row(self.d[i], self.a[i], self.alpha[i], float(q[i]) + self.theta[i])
+            out[i] = t
+        return out
+
+    def forward(self, q: F64) -> F64:
+        """``(4, 4)`` flange pose ``T_base_flange`` (metres) for joints ``q`` ``(6,)`` rad."""
+        t = np.eye(4)
+        for i in range(6):
+            t = t @ _dh_row(self.d[i], self.a[i], self.alpha[i], float(q[i]) + self.theta[i])
+        return t
+
+    def jacobian(self, q: F64) -> F64:
+        """``(6, 6)`` geometric Jacobian of the flange in the base frame (linear rows first)."""
+        return _jacobian_of(self.frames(q))
+
+
+def _jacobian_of(fr: F64) -> F64:
+    """Geometric Jacobian from the DH frames ``(6, 4, 4)`` (joint ``i`` turns about z of frame ``i - 1``)."""
+    axes = np.empty((6, 3))
+    axes[0] = (0.0, 0.0, 1.0)
+    axes[1:] = fr[:5, :3, 2]
+    arm = fr[5, :3, 3][None, :] - np.vstack([np.zeros((1, 3)), fr[:5, :3, 3]])
+    jac = np.empty((6, 6))
+    jac[0] = axes[:, 1] * arm[:, 2] - axes[:, 2] * arm[:, 1]
+    jac[1] = axes[:, 2] * arm[:, 0] - axes[:, 0] * arm[:, 2]
+    jac[2] = axes[:, 0] * arm[:, 1] - axes[:, 1] * arm[:, 0]
+    jac[3:] = axes.T
+    return jac
+
+
+def _dh_row(d: float, a: float, alpha: float, theta: float) -> F64:
+    ct, st = math.cos(theta), math.sin(theta)
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    return np.array(
+        [
+            [ct, -st * ca, st * sa, a * ct],
+            [st, ct * ca, -ct * sa, a * st],
+            [0.0, sa, ca, d],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+
+
+#: Nominal DH tables, ``(d1, a2, a3, d4, d5, d6)`` in metres (UR's published values, as in
+#: ``ur_description``'s ``default_kinematics.yaml``).
+_UR_NOMINAL = {
+    name: DHParameters((d1, 0.0, 0.0, d4, d5, d6), (0.0, a2, a3, 0.0, 0.0, 0.0))
+    for name, (d1, a2, a3, d4, d5, d6) in {
+        "ur3": (0.1519, -0.24365, -0.21325, 0.11235, 0.08535, 0.0819),
+        "ur3e": (0.15185, -0.24355, -0.2132, 0.13105, 0.08535, 0.0921),
+        "ur5": (0.089159, -0.425, -0.39225, 0.10915, 0.09465, 0.0823),
+        "ur5e": (0.1625, -0.425, -0.3922, 0.1333, 0.0997, 0.0996),
+        "ur10": (0.1273, -0.612, -0.5723, 0.163941, 0.1157, 0.0922),
+        "ur10e": (0.1807, -0.6127, -0.57155, 0.17415, 0.11985, 0.11655),
+    }.items()
+}
+#: The UR3's nominal table (the twin's arm and the emulator's default).
+UR3_DH = _UR_NOMINAL["ur3"]
+
+
+def ur_ik_candidates(dh: DHParameters, T_base_flange: F64) -> F64:
+    """Closed-form IK of a UR arm: ``(k, 6)`` joint solutions (``k <= 8``), rad, each joint in [-π, π).
+
+    Exact for a table with the nominal structure; for a calibrated table the closed form runs on its nominal
+    part (``d1``, ``a2``, ``a3``, ``d2 + d3 + d4``, ``d5``, ``d6``, minus the ``theta`` offsets) and the
+    solutions are seeds for :func:`refine_ur_ik`. A wrist-singular solution (``sin q5 ≈ 0``) takes
+    ``q6 = 0``. ``k = 0`` when the pose is out of reach.
+    """
+    d1, a2, a3, d5, d6 = dh.d[0], dh.a[1], dh.a[2], dh.d[4], dh.d[5]
+    d4 = dh.d[1] + dh.d[2] + dh.d[3]
+    t = T_base_flange
+    # wrist centre (origin of frame 5) and the shoulder angle
+    p5x, p5y = t[0, 3] - d6 * t[0, 2], t[1, 3] - d6 * t[1, 2]
+    r = math.hypot(p5x, p5y)
+    if r < abs(d4) - 1e-12 or r < 1e-12:
+        return np.empty((0, 6))
+    psi = math.atan2(p5y, p5x)
+    phi = math.acos(max(-1.0, min(1.0, d4 / r)))
+    r00, r01, r02, px = (float(v) for v in t[0])
+    r10, r11, r12, py = (float(v) for v in t[1])
+    r20, r21, r22, pz = (float(v) for v in t[2])
+    out: list[tuple[float, ...]] = []
+    for s1 in (1.0, -1.0):
+        q1 = psi + s1 * phi + math.pi / 2
+        c1, sn1 = math.cos(q1), math.sin(q1)
+        c5 = (px * sn1 - py * c1 - d4) / d6
+        if abs(c5) > 1.0 + 1e-9:
+            continue
+        base5 = math.acos(max(-1.0, min(1.0, c5)))
+        for s5 in (1.0, -1.0):
+            q5 = s5 * base5
+            sin5, cos5 = math.sin(q5), math.cos(q5)
+            if abs(sin5) < 1e-10:
+                q6 = 0.0
+            else:
+                q6 = math.atan2((-r01 * sn1 + r11 * c1) / sin5, (r00 * sn1 - r10 * c1) / sin5)
+            c6, sn6 = math.cos(q6), math.sin(q6)
+            # joints 2-4 are parallel: a planar two-link problem for the origin of frame 3 in frame 1, and
+            # the direction of frame 4's x axis there
+            x04x = -sin5 * (r02 * c1 + r12 * sn1) - cos5 * (
+                sn6 * (r01 * c1 + r11 * sn1) - c6 * (r00 * c1 + r10 * sn1)
+            )
+            x04y = cos5 * (r20 * c6 - r21 * sn6) - r22 * sin5
+            p13x = (
+                d5 * (sn6 * (r00 * c1 + r10 * sn1) + c6 * (r01 * c1 + r11 * sn1))
+                - d6 * (r02 * c1 + r12 * sn1)
+                + px * c1
+                + py * sn1
+            )
+            p13y = pz - d1 - d6 * r22 + d5 * (r21 * c6 + r20 * sn6)
+            c3 = (p13x * p13x + p13y * p13y - a2 * a2 - a3 * a3) / (2.0 * a2 * a3)
+            if abs(c3) > 1.0 + 1e-9:
+                continue
+            base3 = math.acos(max(-1.0, min(1.0, c3)))
+            for s3 in (1.0, -1.0):
+                q3 = s3 * base3
+                k1, k2 = a2 + a3 * math.cos(q3), a3 * math.sin(q3)
+                q2 = math.atan2(k1 * p13y - k2 * p13x, k1 * p13x + k2 * p13y)
+                c23, s23 = math.cos(q2 + q3), math.sin(q2 + q3)
+                q4 = math.atan2(c23 * x04y - s23 * x04x, x04x * c23 + x04y * s23)
+                out.append((q1, q2, q3, q4, q5, q6))
+    if not out:
+        return np.empty((0, 6))
+    q = np.array(out) - np.asarray(dh.theta)
+    return np.asarray((q + math.pi) % TWO_PI - math.pi, dtype=np.float64)
+
+
+def refine_ur_ik(
+    dh: DHParameters, T_base_flange: F64, q_seed: F64, *, tolerance: float = 1e-10, max_iterations: int = 20
+) -> F64 | None:
+    """Newton's method on the exact forward kinematics of ``dh`` from ``q_seed`` ``(6,)`` rad.
+
+    Returns the joints whose flange pose is within ``tolerance`` (metres and rad) of ``T_base_flange``, or
+    None when it does not converge (a singular Jacobian or a seed on no nearby solution).
+    """
+    q = np.asarray(q_seed, dtype=np.float64).copy()
+    for _ in range(max_iterations):
+        fr = dh.frames(q)
+        cur = fr[5]
+        err = np.concatenate(
+            [
+                T_base_flange[:3, 3] - cur[:3, 3],
+                quat_to_rotvec(quat_from_matrix(T_base_flange[:3, :3] @ cur[:3, :3].T)),
+            ]
+        )
+        if float(np.max(np.abs(err))) < tolerance:
+            return q
+        try:
+            q = q + np.linalg.solve(_jacobian_of(fr), err)
+        except np.linalg.LinAlgError:
+            return None
+    return None
+
+
+#: When the closest closed-form solution is farther than this from ``q_near`` (largest joint difference, rad),
+#: a Newton solve started at ``q_near`` is tried too: near a wrist singularity the closed form picks an
+#: arbitrary ``q6`` and the solution on ``q_near``'s side of the singularity is missed.
+IK_BRANCH_CHECK = 0.1
+
+
+def ur_closest_ik(
+    dh: DHParameters,
+    T_base_flange: ArrayLike,
+    q_near: ArrayLike,
+    lower: ArrayLike,
+    upper: ArrayLike,
+) -> F64 | None:
+    """The UR arm's joints ``(6,)`` rad reaching ``T_base_flange`` ``(4, 4)`` that lie closest to ``q_near``.
+
+    This is the project's one UR IK (the runtime's :class:`URKinematics`, the twin plant and the controller
+    emulator call it). Each closed-form solution (:func:`ur_ik_candidates`) is shifted by multiples of 2π to
+    the equivalent nearest ``q_near`` and dropped when outside ``[lower, upper]`` ``(6,)``; the one with the
+    smallest largest-joint difference wins. For a calibrated table it is then refined on the exact model
+    (:func:`refine_ur_ik`); if it is farther than :data:`IK_BRANCH_CHECK`, a Newton solve from ``q_near`` is
+    kept instead when it is closer. None when nothing reaches the pose within the limits.
+    """
+    t = np.asarray(T_base_flange, dtype=np.float64)
+    near = np.asarray(q_near, dtype=np.float64)
+    lo = np.asarray(lower, dtype=np.float64)
+    hi = np.asarray(upper, dtype=np.float64)
+    exact = dh.has_nominal_structure
+
+    def inside(q: F64) -> NDArray[np.bool_]:
+        return np.asarray(np.all((q >= lo - 1e-9) & (q <= hi + 1e-9), axis=-1))
+
+    cands = ur_ik_candidates(dh, t)
+    # each candidate's 2π-equivalent nearest q_near, within the limits
+    cands = near + (cands - near + math.pi) % TWO_PI - math.pi
+    cands = cands[inside(cands)]
+    best: F64 | None = None
+    best_d = math.inf
+    if len(cands):
+        dists = np.max(np.abs(cands - near), axis=1)
+        i = int(np.argmin(dists))
+        best, best_d = cands[i], float(dists[i])
+    if best is not None and not exact:
+        refined = refine_ur_ik(dh, t, best)
+        if refined is not None:
+            refined = near + (refined - near + math.pi) % TWO_PI - math.pi
+        best = refined if refined is not None and inside(refined) else None
+        best_d = math.inf if best is None else float(np.max(np.abs(best - near)))
+    if best is None or best_d > IK_BRANCH_CHECK:
+        local = refine_ur_ik(dh, t, near)
+        if local is not None and inside(local) and float(np.max(np.abs(local - near))) < best_d:
+            best = local
+    return best
 
 
 class URKinematics(ArmKinematics):
-    """Analytic IK of a UR arm (``ur-analytic-ik``), nominal DH, base frame ``base`` of the controller.
+    """Analytic IK of a UR arm from its DH table (:func:`ur_closest_ik`), in the controller's ``base`` frame.
 
     Args:
-        model: ``"ur3"`` (default), ``"ur3e"``, ``"ur5"``, ...
+        model: ``"ur3"`` (default), ``"ur3e"``, ``"ur5"``, ... (names the nominal table).
+        dh: the DH table to use (the controller's calibrated one on a real arm); the model's nominal table
+            by default.
         T_world_base: ``(4, 4)`` pose of the UR ``base`` frame in the world frame (identity by default).
         T_flange_tcp: ``(4, 4)`` flange → TCP (identity by default).
         max_joint_step: largest accepted joint change from ``q_near``, rad.
@@ -209,6 +493,7 @@ class URKinematics(ArmKinematics):
         self,
         model: str = "ur3",
         *,
+        dh: DHParameters | None = None,
         T_world_base: ArrayLike | None = None,
         T_flange_tcp: ArrayLike | None = None,
         max_joint_step: float = 0.5,
@@ -219,12 +504,12 @@ class URKinematics(ArmKinematics):
         upper: ArrayLike | None = None,
     ) -> None:
         super().__init__(T_world_base=T_world_base, T_flange_tcp=T_flange_tcp, max_joint_step=max_joint_step)
-        if model not in _UR_MODELS:
-            raise ValueError(f"model: expected one of {list(_UR_MODELS)}, got {model!r}")
-        import ur_analytic_ik
-
+        if model not in _UR_NOMINAL:
+            raise ValueError(f"model: expected one of {sorted(_UR_NOMINAL)}, got {model!r}")
+        if dh is not None and not isinstance(dh, DHParameters):
+            raise TypeError(f"dh: expected DHParameters, got {type(dh).__name__}")
         self.model = model
-        self._mod = getattr(ur_analytic_ik, model)
+        self.dh = DHParameters.nominal(model) if dh is None else dh
         default_hi = np.array([TWO_PI, TWO_PI, math.pi, TWO_PI, TWO_PI, TWO_PI])
         self.upper = default_hi if upper is None else self._joints(upper, "upper")
         self.lower = -default_hi if lower is None else self._joints(lower, "lower")
@@ -235,6 +520,7 @@ class URKinematics(ArmKinematics):
     def _copy_with(self, *, T_flange_tcp: F64) -> URKinematics:
         return URKinematics(
             self.model,
+            dh=self.dh,
             T_world_base=self.T_world_base,
             T_flange_tcp=T_flange_tcp,
             max_joint_step=self.max_joint_step,
@@ -246,13 +532,11 @@ class URKinematics(ArmKinematics):
         )
 
     def flange(self, q: F64) -> F64:
-        return np.asarray(self._mod.forward_kinematics(*[float(v) for v in q]), dtype=np.float64)
+        return self.dh.forward(q)
 
     def branch(self, q: F64) -> tuple[int, int, int]:
         """Configuration signs ``(shoulder, elbow, wrist)`` of joints ``q``; 0 where the sign is undefined."""
-        t = self.flange(q)
-        d6 = self._d6()
-        wc = t[:3, 3] - d6 * t[:3, 2]
+        wc = self._wrist_centre(q)
         # Shoulder: which side of the base the wrist centre is on, seen along the shoulder joint's direction.
         shoulder_axis = np.array([math.sin(q[0]), -math.cos(q[0])])
         side = float(np.dot(wc[:2], shoulder_axis))
@@ -268,29 +552,17 @@ class URKinematics(ArmKinematics):
             sgn(wrist, self.wrist_singularity),
         )
 
-    def _d6(self) -> float:
-        # Distance flange → wrist centre along the flange z axis (d6 of the DH table).
-        return _UR_D6[self.model]
+    def _wrist_centre(self, q: F64) -> F64:
+        # Flange → wrist centre along the flange z axis (d6 of the DH table).
+        t = self.flange(q)
+        return np.asarray(t[:3, 3] - self.dh.d[5] * t[:3, 2], dtype=np.float64)
 
     def _solve_flange(self, T_base_flange: F64, q_near: F64) -> F64:
-        sols = self._mod.inverse_kinematics(np.ascontiguousarray(T_base_flange))
-        if not sols:
-            raise IKError("unreachable", "pose is out of the arm's reach (no analytic IK solution)")
-        best: F64 | None = None
-        best_dist = math.inf
-        for sol in sols:
-            q = np.asarray(sol, dtype=np.float64)
-            if not np.all(np.isfinite(q)):
-                continue
-            # Unwrap each joint to the 2π-equivalent nearest to q_near.
-            q = q + TWO_PI * np.round((q_near - q) / TWO_PI)
-            if np.any(q < self.lower - 1e-9) or np.any(q > self.upper + 1e-9):
-                continue
-            dist = float(np.sum((q - q_near) ** 2))
-            if dist < best_dist:
-                best, best_dist = q, dist
+        best = ur_closest_ik(self.dh, T_base_flange, q_near, self.lower, self.upper)
         if best is None:
-            raise IKError("joint_limits", f"all {len(sols)} IK solutions lie outside the joint limits")
+            if not len(ur_ik_candidates(self.dh, T_base_flange)):
+                raise IKError("unreachable", "pose is out of the arm's reach (no analytic IK solution)")
+            raise IKError("joint_limits", "every IK solution lies outside the joint limits")
         self._check_singular(best)
         want = self.branch(q_near)
         got = self.branch(best)
@@ -307,16 +579,12 @@ class URKinematics(ArmKinematics):
             raise IKError("singular", f"wrist singularity: |sin(q5)| = {abs(math.sin(q[4])):.4f}")
         if abs(math.sin(q[2])) < self.elbow_singularity:
             raise IKError("singular", f"elbow singularity: |sin(q3)| = {abs(math.sin(q[2])):.4f}")
-        t = self.flange(q)
-        wc = t[:3, 3] - self._d6() * t[:3, 2]
+        wc = self._wrist_centre(q)
         r = float(np.linalg.norm(wc[:2]))
         if r < self.shoulder_singularity:
             raise IKError(
                 "singular", f"shoulder singularity: wrist centre {r * 1000:.1f} mm from the base axis"
             )
-
-
-_UR_D6 = {"ur3": 0.0819, "ur3e": 0.0921, "ur5": 0.0823, "ur5e": 0.0996, "ur10": 0.0922, "ur10e": 0.1165}
 
 
 # ---- Panda ------------------------------------------------------------------------------------------------

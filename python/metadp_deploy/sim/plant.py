@@ -23,12 +23,14 @@ import dataclasses
 import enum
 import logging
 import math
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from metadp_deploy.motion.ik import UR3_DH, DHParameters, ur_closest_ik
 from metadp_deploy.sim import ur3_model
 from metadp_deploy.sim.world import SimWorld, pose_to_matrix
 
@@ -510,27 +512,46 @@ def _joint_index(world: SimWorld, body: int) -> dict[str, int]:
 
 
 class UR3Plant(ArmPlant):
-    """The UR3 (CB3) with the Robotiq-2F-85-like gripper, base frame at ``base_pose`` (default: world origin).
+    """The UR3 (CB3) with the Robotiq-2F-85-like gripper, base frame at the world origin.
 
-    Kinematics: :meth:`fk` is the nominal DH model (``ur3_model.dh_fk``) with the TCP offset; it equals the
-    simulated link frames to PyBullet's float precision.
+    Kinematics: the arm is built from the DH table ``dh`` (the nominal UR3 by default; a perturbed table
+    stands for a factory-calibrated arm whose true geometry departs from the nominal one). :meth:`fk` is that
+    table's forward kinematics with the gripper's TCP offset; it equals the simulated link frames to
+    PyBullet's float precision. :meth:`ik` is the project's UR IK
+    (:func:`metadp_deploy.motion.ik.ur_closest_ik`) on the same table.
+
+    Args:
+        world: the world to load the arm into.
+        q0: ``(6,)`` initial joints, rad (default :data:`UR3_HOME`).
+        urdf: a URDF to load instead of the one generated from ``dh``.
+        dh: the arm's DH table.
     """
 
     name = "ur3"
     dof = 6
 
-    def __init__(self, world: SimWorld, *, q0: ArrayLike | None = None, urdf: Path | None = None) -> None:
-        path = urdf or ur3_model.urdf_path()
-        if not path.is_file():
-            raise FileNotFoundError(f"UR3 URDF not found: {path}")
-        body = int(
-            world.p.loadURDF(
-                str(path),
-                useFixedBase=True,
-                flags=world.p.URDF_USE_INERTIA_FROM_FILE,
-                physicsClientId=world.client,
-            )
-        )
+    def __init__(
+        self,
+        world: SimWorld,
+        *,
+        q0: ArrayLike | None = None,
+        urdf: Path | None = None,
+        dh: DHParameters = UR3_DH,
+    ) -> None:
+        if not isinstance(dh, DHParameters):
+            raise TypeError(f"dh: expected DHParameters, got {type(dh).__name__}")
+        self.dh = dh
+        if urdf is not None or dh == UR3_DH:
+            path = urdf or ur3_model.urdf_path()
+            if not path.is_file():
+                raise FileNotFoundError(f"UR3 URDF not found: {path}")
+            body = self._load(world, path)
+        else:
+            # PyBullet loads URDFs from files only: write this table's model to a temporary one.
+            with tempfile.TemporaryDirectory(prefix="metadp-ur3-") as tmp:
+                path = Path(tmp) / ur3_model.URDF_NAME
+                path.write_text(ur3_model.build_urdf(dh))
+                body = self._load(world, path)
         idx = _joint_index(world, body)
         joints = [idx[n] for n in ur3_model.JOINT_NAMES]
         super().__init__(world, body, joints, tcp_link=idx["link:tcp"], flange_link=idx["link:flange"])
@@ -545,41 +566,36 @@ class UR3Plant(ArmPlant):
         self.gripper = Gripper(
             world, body, [idx["left_finger_joint"], idx["right_finger_joint"]], ROBOTIQ_2F85
         )
+        self._tcp = ur3_model.tcp_transform()
+        self._tcp_inv = np.linalg.inv(self._tcp)
         self.reset_joints(UR3_HOME if q0 is None else q0)
 
+    @staticmethod
+    def _load(world: SimWorld, path: Path) -> int:
+        return int(
+            world.p.loadURDF(
+                str(path),
+                useFixedBase=True,
+                flags=world.p.URDF_USE_INERTIA_FROM_FILE,
+                physicsClientId=world.client,
+            )
+        )
+
     def fk(self, q: ArrayLike) -> NDArray[np.float64]:
-        """``T_base_tcp`` (4×4) of the nominal DH model plus the gripper's TCP offset."""
-        return ur3_model.dh_fk(np.asarray(q, dtype=np.float64)) @ ur3_model.tcp_transform()
+        """``T_base_tcp`` (4×4) of the arm's DH table plus the gripper's TCP offset."""
+        return ur3_model.dh_fk(np.asarray(q, dtype=np.float64), self.dh) @ self._tcp
 
     def fk_flange(self, q: ArrayLike) -> NDArray[np.float64]:
-        """``T_base_flange`` (4×4) of the nominal DH model."""
-        return ur3_model.dh_fk(np.asarray(q, dtype=np.float64))
+        """``T_base_flange`` (4×4) of the arm's DH table."""
+        return ur3_model.dh_fk(np.asarray(q, dtype=np.float64), self.dh)
 
     def ik(self, T_base_tcp: ArrayLike, q_near: ArrayLike) -> NDArray[np.float64] | None:
-        """Analytic IK (ur_analytic_ik, nominal UR3 DH) closest to ``q_near``; None if unreachable.
+        """Joints ``(6,)`` putting the TCP at ``T_base_tcp`` (4×4) closest to ``q_near``; None if unreachable.
 
-        Solutions are unwrapped by multiples of 2π to be as close as possible to ``q_near``.
+        :func:`metadp_deploy.motion.ik.ur_closest_ik` on the arm's DH table within its joint limits.
         """
-        import ur_analytic_ik
-
-        T = np.ascontiguousarray(np.asarray(T_base_tcp, dtype=np.float64))
-        near = np.asarray(q_near, dtype=np.float64)
-        sols = ur_analytic_ik.ur3.inverse_kinematics_with_tcp(
-            T, np.ascontiguousarray(ur3_model.tcp_transform())
-        )
-        best: NDArray[np.float64] | None = None
-        best_d = math.inf
-        for s in sols:
-            q = np.asarray(s, dtype=np.float64)
-            if not np.all(np.isfinite(q)):
-                continue
-            q = near + (q - near + math.pi) % (2 * math.pi) - math.pi
-            if np.any(q < self.lower) or np.any(q > self.upper):
-                continue
-            d = float(np.max(np.abs(q - near)))
-            if d < best_d:
-                best, best_d = q, d
-        return best
+        t = np.asarray(T_base_tcp, dtype=np.float64)
+        return ur_closest_ik(self.dh, t @ self._tcp_inv, q_near, self.lower, self.upper)
 
 
 class PandaPlant(ArmPlant):

@@ -1,8 +1,12 @@
-"""The UR3 (CB3) model: nominal DH parameters, forward kinematics and the project-built URDF.
+"""The UR3 (CB3) model: its DH table (nominal by default), forward kinematics and the project-built URDF.
 
-The URDF is generated from the DH table so that PyBullet's link frames match the DH model exactly:
-URDF link ``i`` is DH frame ``i-1`` turned by ``Rz(q_i)``; the joint origin of joint ``i`` is the trailing
-part ``Tz(d) Tx(a) Rx(alpha)`` of DH row ``i-1``. The ``flange`` link is DH frame 6, the frame the UR
+The DH table and the kinematics come from :mod:`metadp_deploy.motion.ik`
+(:data:`~metadp_deploy.motion.ik.UR3_DH`, :class:`~metadp_deploy.motion.ik.DHParameters`); this module adds
+the URDF. The URDF is generated from a DH
+table (the nominal one for the shipped asset, a perturbed one for an emulated "calibrated" arm) so that
+PyBullet's link frames match the DH model exactly: URDF link ``i`` is DH frame ``i-1`` turned by
+``Rz(q_i + theta_i)``; the joint origin of joint ``i`` is the trailing part ``Tz(d) Tx(a) Rx(alpha)`` of DH
+row ``i-1`` followed by ``Rz(theta_i)``. The ``flange`` link is DH frame 6, the frame the UR
 controller reports as the tool flange (zero TCP) in its ``base`` frame, which is the twin's world frame
 when the robot stands at the origin.
 
@@ -23,6 +27,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from metadp_deploy.motion.ik import UR3_DH, DHParameters
+
 __all__ = [
     "DH_A",
     "DH_ALPHA",
@@ -42,10 +48,11 @@ __all__ = [
     "urdf_path",
 ]
 
-#: Standard DH parameters of the UR3 (CB3), metres / radians; theta offsets are 0.
-DH_D = np.array([0.1519, 0.0, 0.0, 0.11235, 0.08535, 0.0819])
-DH_A = np.array([0.0, -0.24365, -0.21325, 0.0, 0.0, 0.0])
-DH_ALPHA = np.array([math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0])
+#: Nominal standard DH parameters of the UR3 (CB3), metres / radians (theta offsets are 0); the values of
+#: :data:`metadp_deploy.motion.ik.UR3_DH`.
+DH_D = np.array(UR3_DH.d)
+DH_A = np.array(UR3_DH.a)
+DH_ALPHA = np.array(UR3_DH.alpha)
 
 JOINT_NAMES = (
     "shoulder_pan_joint",
@@ -79,19 +86,6 @@ FINGER_MASS = 0.06
 URDF_NAME = "ur3_gripper.urdf"
 
 
-def _dh(d: float, a: float, alpha: float, theta: float) -> NDArray[np.float64]:
-    ct, st = math.cos(theta), math.sin(theta)
-    ca, sa = math.cos(alpha), math.sin(alpha)
-    return np.array(
-        [
-            [ct, -st * ca, st * sa, a * ct],
-            [st, ct * ca, -ct * sa, a * st],
-            [0.0, sa, ca, d],
-            [0.0, 0.0, 0.0, 1.0],
-        ]
-    )
-
-
 def _check_q(q: NDArray[np.float64]) -> NDArray[np.float64]:
     arr = np.asarray(q, dtype=np.float64)
     if arr.shape != (6,):
@@ -101,28 +95,18 @@ def _check_q(q: NDArray[np.float64]) -> NDArray[np.float64]:
     return arr
 
 
-def dh_fk_all(q: NDArray[np.float64]) -> NDArray[np.float64]:
-    """DH frames 1..6 for joint angles ``q``.
-
-    Args:
-        q: ``(6,)`` joint angles, rad.
+def dh_fk_all(q: NDArray[np.float64], dh: DHParameters = UR3_DH) -> NDArray[np.float64]:
+    """DH frames 1..6 of table ``dh`` (nominal UR3 by default) for joint angles ``q`` ``(6,)`` rad.
 
     Returns:
         ``(6, 4, 4)`` poses ``T_base_frame_i`` (metres).
     """
-    arr = _check_q(q)
-    out = np.empty((6, 4, 4))
-    T = np.eye(4)
-    for i in range(6):
-        T = T @ _dh(float(DH_D[i]), float(DH_A[i]), float(DH_ALPHA[i]), float(arr[i]))
-        out[i] = T
-    return out
+    return dh.frames(_check_q(q))
 
 
-def dh_fk(q: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The flange pose ``T_base_flange`` (4×4, metres) of the nominal DH model for ``q`` ``(6,)`` rad."""
-    T: NDArray[np.float64] = dh_fk_all(q)[5]
-    return T
+def dh_fk(q: NDArray[np.float64], dh: DHParameters = UR3_DH) -> NDArray[np.float64]:
+    """The flange pose ``T_base_flange`` (4×4, metres) of table ``dh`` for ``q`` ``(6,)`` rad."""
+    return dh.forward(_check_q(q))
 
 
 def tcp_transform() -> NDArray[np.float64]:
@@ -180,9 +164,23 @@ def _box(size: tuple[float, float, float], centre: tuple[float, float, float], m
     )
 
 
-def build_urdf() -> str:
-    """The UR3 + gripper URDF text (deterministic; :func:`urdf_path` is this text written to the assets)."""
-    d, a = DH_D, DH_A
+def _joint_rpy(alpha: float, theta: float) -> tuple[float, float, float]:
+    """URDF ``rpy`` (``R = Rz(yaw) Ry(pitch) Rx(roll)``) of ``Rx(alpha) Rz(theta)``."""
+    if theta == 0.0:
+        return (alpha, 0.0, 0.0)
+    ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(theta), math.sin(theta)
+    r = np.array([[ct, -st, 0.0], [ca * st, ca * ct, -sa], [sa * st, sa * ct, ca]])
+    return (
+        math.atan2(r[2, 1], r[2, 2]),
+        math.asin(max(-1.0, min(1.0, -r[2, 0]))),
+        math.atan2(r[1, 0], r[0, 0]),
+    )
+
+
+def build_urdf(dh: DHParameters = UR3_DH) -> str:
+    """The UR3 + gripper URDF text for DH table ``dh`` (deterministic; :func:`urdf_path` is the text of the
+    nominal table written to the assets)."""
+    d, a, alpha, theta = np.array(dh.d), np.array(dh.a), np.array(dh.alpha), dh.theta
     parts: list[str] = ['<?xml version="1.0"?>', '<robot name="ur3_gripper">']
     parts.append('<material name="ur_grey"><color rgba="0.7 0.7 0.72 1"/></material>')
     parts.append('<material name="ur_blue"><color rgba="0.35 0.55 0.8 1"/></material>')
@@ -226,10 +224,11 @@ def build_urdf() -> str:
     parent = "base_link"
     for i in range(6):
         if i == 0:
-            xyz, rpy = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+            xyz, rpy = (0.0, 0.0, 0.0), (0.0, 0.0, float(theta[0]))
         else:
-            # trailing part of DH row i-1: Tz(d) Tx(a) Rx(alpha) == translation (a, 0, d) then roll alpha
-            xyz, rpy = (float(a[i - 1]), 0.0, float(d[i - 1])), (float(DH_ALPHA[i - 1]), 0.0, 0.0)
+            # trailing part of DH row i-1: Tz(d) Tx(a) Rx(alpha) == translation (a, 0, d) then roll alpha;
+            # then joint i's angle offset about the new z
+            xyz, rpy = (float(a[i - 1]), 0.0, float(d[i - 1])), _joint_rpy(float(alpha[i - 1]), theta[i])
         m = LINK_MASSES[i]
         inertia = _cyl_inertia(m, 0.04, float(sizes[i]))
         if i in (1, 2):  # the long links lie along x
@@ -248,7 +247,7 @@ def build_urdf() -> str:
     parts.append('<link name="flange">' + _inertial(0.01, (0, 0, 0), (1e-6, 1e-6, 1e-6)) + "</link>")
     parts.append(
         f'<joint name="flange_joint" type="fixed"><parent link="wrist_3_link"/><child link="flange"/>'
-        f"{_origin((float(a[5]), 0.0, float(d[5])), (float(DH_ALPHA[5]), 0.0, 0.0))}</joint>"
+        f"{_origin((float(a[5]), 0.0, float(d[5])), (float(alpha[5]), 0.0, 0.0))}</joint>"
     )
     # gripper: coupling + body, fixed to the flange
     body = _cylinder_along("z", 0.0375, 0.015, (0, 0, 0.0075), "dark") + _box(

@@ -128,10 +128,8 @@ SERVOJ_GAIN_RANGE = (100.0, 2000.0)
 MAX_RT_RECEIVE_TIMEOUT_MS = 200
 
 # ---- UR3 (CB3) model ---------------------------------------------------------------------------------------
-#: Standard DH parameters of the UR3 (metres, radians): d, a, alpha per joint.
-UR3_DH_D = (0.1519, 0.0, 0.0, 0.11235, 0.08535, 0.0819)
-UR3_DH_A = (0.0, -0.24365, -0.21325, 0.0, 0.0, 0.0)
-UR3_DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+#: The UR3's DH table (nominal, and the calibrated one a controller reports) is a
+#: :class:`metadp_deploy.motion.ik.DHParameters`; its kinematics and IK are in :mod:`metadp_deploy.motion.ik`.
 
 #: Joint position limits, rad. The controller allows ±2π on every joint; the elbow is kept to ±π as in the
 #: UR ROS description (self-collision), which is what the project uses everywhere.
@@ -143,29 +141,3 @@ UR3_VELOCITY_LIMITS: NDArray[np.float64] = np.array([math.pi] * 3 + [2 * math.pi
 #: Control periods by controller generation, seconds.
 CB3_PERIOD = 0.008
 E_SERIES_PERIOD = 0.002
-
-
-def ur3_forward_kinematics(q: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Flange pose of the UR3 in the controller's base frame.
-
-    Args:
-        q: ``(6,)`` joint positions, rad.
-
-    Returns:
-        ``(4, 4)`` homogeneous transform ``T_base_flange`` (metres).
-    """
-    t = np.eye(4)
-    for i in range(6):
-        ct, st = math.cos(float(q[i])), math.sin(float(q[i]))
-        ca, sa = math.cos(UR3_DH_ALPHA[i]), math.sin(UR3_DH_ALPHA[i])
-        a, d = UR3_DH_A[i], UR3_DH_D[i]
-        link = np.array(
-            [
-                [ct, -st * ca, st * sa, a * ct],
-                [st, ct * ca, -ct * sa, a * st],
-                [0.0, sa, ca, d],
-                [0.0, 0.0, 0.0, 1.0],
-            ]
-        )
-        t = t @ link
-    return t

@@ -75,9 +75,6 @@ from metadp_deploy.robots.ur._geometry import (
 from metadp_deploy.robots.ur.constants import (
     CB3_PERIOD,
     E_SERIES_PERIOD,
-    UR3_DH_A,
-    UR3_DH_ALPHA,
-    UR3_DH_D,
     ProgramState,
     RobotMode,
     SafetyMode,
@@ -506,7 +503,7 @@ class Controller:
             qd_actual=s.qd_actual,
             tcp_pose=s.tool_vector_actual,
             tcp_offset=np.zeros(6),
-            dh=(np.array(UR3_DH_D), np.array(UR3_DH_A), np.array(UR3_DH_ALPHA)),
+            dh=self.plant.dh,
         )
 
     def _advance(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:

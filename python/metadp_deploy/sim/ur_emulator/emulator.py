@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from metadp_deploy.motion.ik import DHParameters
 from metadp_deploy.robots.ur import constants as urc
 from metadp_deploy.sim.ur_emulator import frames
 from metadp_deploy.sim.ur_emulator.controller import Controller, ControllerStats
@@ -97,6 +98,9 @@ class EmulatorConfig:
         clock: ``"realtime"`` (a cycle every control period of wall-clock time, as a real controller) or
             ``"lockstep"`` (a cycle as soon as the streaming program has consumed the host's reply to the
             previous frame: a deterministic twin; see :mod:`.controller`).
+        dh: the arm's DH table for a new plant (None: the nominal UR3). A perturbed table stands for a
+            factory-calibrated arm: the plant moves with it and the primary interface publishes it in
+            KinematicsInfo, as a real controller publishes its calibration.
     """
 
     host: str = "127.0.0.1"
@@ -109,6 +113,7 @@ class EmulatorConfig:
     allow_remote_sockets: bool = False
     realtime_priority: int | None = None
     clock: str = "realtime"
+    dh: DHParameters | None = None
 
     def __post_init__(self) -> None:
         parse_version(self.version)
@@ -122,6 +127,8 @@ class EmulatorConfig:
             raise ValueError(f"realtime_priority: expected 1..99 or None, got {self.realtime_priority}")
         if not self.unlock_delay >= 0:
             raise ValueError(f"unlock_delay: expected >= 0 s, got {self.unlock_delay}")
+        if self.dh is not None and not isinstance(self.dh, DHParameters):
+            raise ValueError(f"dh: expected DHParameters or None, got {type(self.dh).__name__}")
 
 
 class UREmulator:
@@ -139,7 +146,11 @@ class UREmulator:
         self.version = parse_version(self.config.version)
         q0 = None if self.config.q0 is None else np.asarray(self.config.q0, dtype=np.float64)
         self._owns_plant = plant is None
-        self.plant: EmulatorPlant = plant if plant is not None else make_plant(self.config.plant, q0)
+        if plant is not None and self.config.dh is not None and plant.dh != self.config.dh:
+            raise ValueError("UREmulator: config.dh differs from the DH table of the given plant")
+        self.plant: EmulatorPlant = (
+            plant if plant is not None else make_plant(self.config.plant, q0, dh=self.config.dh)
+        )
         allowed = (
             None
             if self.config.allow_remote_sockets

@@ -12,6 +12,7 @@ import struct
 import numpy as np
 from numpy.typing import NDArray
 
+from metadp_deploy.motion.ik import DHParameters
 from metadp_deploy.robots.ur.realtime import expected_frame_length
 
 __all__ = [
@@ -118,11 +119,12 @@ def build_robot_state_message(
     qd_actual: NDArray[np.float64],
     tcp_pose: NDArray[np.float64],
     tcp_offset: NDArray[np.float64],
-    dh: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]],
+    dh: DHParameters,
 ) -> bytes:
     """Robot state (type 16) with sub-packages robot mode (0), joint data (1), cartesian (4), kinematics (5).
 
-    The robot-mode sub-package is 46 bytes (3.2+) or 47 bytes (5.x); cartesian info carries the TCP offset.
+    The robot-mode sub-package is 46 bytes (3.2+) or 47 bytes (5.x); cartesian info carries the TCP offset;
+    kinematics info carries the arm's DH table ``dh`` (theta, a, d, alpha, as URCL reads them).
     """
     mode = struct.pack(
         ">Q7?bBdd",
@@ -146,10 +148,9 @@ def build_robot_state_message(
         for j in range(6)
     )
     cart = struct.pack(">6d", *tcp_pose) + struct.pack(">6d", *tcp_offset)
-    d, a, alpha = dh
     kin = (
         struct.pack(">6I", *([0] * 6))
-        + struct.pack(">24d", *([0.0] * 6), *a, *d, *alpha)
+        + struct.pack(">24d", *dh.theta, *dh.a, *dh.d, *dh.alpha)
         + struct.pack(">I", 2)
     )
     body = (

@@ -7,9 +7,14 @@ its
   Robotiq-like gripper, stepping the twin's world. It can wrap a plant that a task scene already built, so
   the emulator stands in front of the very arm the task, the cameras and the capture tools use.
 - :class:`KinematicPlant` (fast option, no PyBullet): the arm follows the commanded joints exactly (an ideal
-  position servo), forward kinematics from the nominal DH model plus the same TCP offset as the twin, and a
+  position servo), forward kinematics from its DH table plus the same TCP offset as the twin, and a
   gripper that moves at the commanded speed with no objects. Use it for protocol tests and benchmarks of the
   client where physics does not matter.
+
+Both take the arm's DH table (:class:`~metadp_deploy.motion.ik.DHParameters`, the nominal UR3 by default):
+it is the "true" arm, whose forward kinematics give the reported TCP pose, and the table the controller
+publishes in its primary-interface KinematicsInfo (as a real controller publishes its factory calibration).
+Both solve IK with the project's one UR IK, :func:`metadp_deploy.motion.ik.ur_closest_ik`.
 
 Every method is called from the emulator's control thread while it holds :attr:`EmulatorPlant.lock`;
 other threads (a camera renderer in the same world) take the same lock.
@@ -17,21 +22,15 @@ other threads (a camera renderer in the same world) take the same lock.
 
 from __future__ import annotations
 
-import math
 import threading
-from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from metadp_deploy.robots.ur._geometry import matrix_to_quat, quat_to_rotvec
-from metadp_deploy.robots.ur.constants import (
-    UR3_JOINT_LOWER,
-    UR3_JOINT_UPPER,
-    UR3_VELOCITY_LIMITS,
-    ur3_forward_kinematics,
-)
+from metadp_deploy.motion.ik import UR3_DH, DHParameters, ur_closest_ik
+from metadp_deploy.robots.ur._geometry import matrix_to_quat
+from metadp_deploy.robots.ur.constants import UR3_JOINT_LOWER, UR3_JOINT_UPPER, UR3_VELOCITY_LIMITS
 from metadp_deploy.sim import ur3_model
 
 __all__ = ["UR3_HOME", "EmulatorPlant", "KinematicPlant", "TwinPlant", "make_plant"]
@@ -49,6 +48,8 @@ class EmulatorPlant(Protocol):
     """
 
     lock: threading.RLock
+    #: the arm's true DH table (published in KinematicsInfo)
+    dh: DHParameters
     lower: NDArray[np.float64]
     upper: NDArray[np.float64]
     velocity_limits: NDArray[np.float64]
@@ -93,85 +94,25 @@ class EmulatorPlant(Protocol):
         """Release resources (the world, if the plant owns it)."""
 
 
-def _closest_ik(
-    t_base_tcp: NDArray[np.float64], q_near: NDArray[np.float64], tcp: NDArray[np.float64]
-) -> NDArray[np.float64] | None:
-    import ur_analytic_ik
-
-    sols = ur_analytic_ik.ur3.inverse_kinematics_with_tcp(
-        np.ascontiguousarray(t_base_tcp, dtype=np.float64), np.ascontiguousarray(tcp)
-    )
-    best: NDArray[np.float64] | None = None
-    best_d = math.inf
-    for s in sols:
-        q = np.asarray(s, dtype=np.float64)
-        if not np.all(np.isfinite(q)):
-            continue
-        q = q_near + (q - q_near + math.pi) % (2 * math.pi) - math.pi
-        if np.any(q < UR3_JOINT_LOWER) or np.any(q > UR3_JOINT_UPPER):
-            continue
-        d = float(np.max(np.abs(q - q_near)))
-        if d < best_d:
-            best, best_d = q, d
-    return best
-
-
-#: An analytic IK solution farther than this from ``q_near`` (max joint difference, rad) is checked against
-#: a Newton solve started at ``q_near``: ur_analytic_ik filters out valid solutions in some configurations
-#: (it reports "Detected and filtered incorrect IK solution"), leaving only another branch.
-IK_BRANCH_CHECK = 0.1
-
-
-def refine_ik(
-    fk: Callable[[NDArray[np.float64]], NDArray[np.float64]],
-    t_base_tcp: NDArray[np.float64],
-    q_near: NDArray[np.float64],
-    analytic: NDArray[np.float64] | None,
-) -> NDArray[np.float64] | None:
-    """``analytic`` unless a Newton solve from ``q_near`` reaches ``t_base_tcp`` closer to ``q_near``.
-
-    Newton: numerical Jacobian of ``fk`` (position and rotation vector), at most 20 steps, converged when the
-    pose error is below 1e-9 (m / rad); the result must lie within the joint limits.
-    """
-    if analytic is not None and float(np.max(np.abs(analytic - q_near))) <= IK_BRANCH_CHECK:
-        return analytic
-    q = np.asarray(q_near, dtype=np.float64).copy()
-    h = 1e-7
-    for _ in range(20):
-        t = fk(q)
-        err = np.concatenate(
-            [t_base_tcp[:3, 3] - t[:3, 3], quat_to_rotvec(matrix_to_quat(t_base_tcp[:3, :3] @ t[:3, :3].T))]
-        )
-        if float(np.max(np.abs(err))) < 1e-9:
-            break
-        jac = np.zeros((6, 6))
-        for j in range(6):
-            dq = q.copy()
-            dq[j] += h
-            tj = fk(dq)
-            jac[:3, j] = (tj[:3, 3] - t[:3, 3]) / h
-            jac[3:, j] = quat_to_rotvec(matrix_to_quat(tj[:3, :3] @ t[:3, :3].T)) / h
-        q = q + np.linalg.lstsq(jac, err, rcond=None)[0]
-    else:
-        return analytic
-    if np.any(q < UR3_JOINT_LOWER) or np.any(q > UR3_JOINT_UPPER):
-        return analytic
-    if analytic is None or np.max(np.abs(q - q_near)) < np.max(np.abs(analytic - q_near)):
-        return q
-    return analytic
-
-
 class KinematicPlant:
     """An ideal UR3: joints equal the command after each step (see the module docstring).
 
     Args:
         q0: ``(6,)`` initial joints (default :data:`UR3_HOME`).
         tcp_offset_z: TCP along the flange z axis, metres.
+        dh: the arm's DH table (nominal UR3 by default).
     """
 
     def __init__(
-        self, q0: NDArray[np.float64] | None = None, *, tcp_offset_z: float = DEFAULT_TCP_OFFSET_Z
+        self,
+        q0: NDArray[np.float64] | None = None,
+        *,
+        tcp_offset_z: float = DEFAULT_TCP_OFFSET_Z,
+        dh: DHParameters = UR3_DH,
     ) -> None:
+        if not isinstance(dh, DHParameters):
+            raise TypeError(f"dh: expected DHParameters, got {type(dh).__name__}")
+        self.dh = dh
         self.lock = threading.RLock()
         self.lower = UR3_JOINT_LOWER.copy()
         self.upper = UR3_JOINT_UPPER.copy()
@@ -182,6 +123,7 @@ class KinematicPlant:
         self._cmd_qd = np.zeros(6)
         self._tcp = np.eye(4)
         self._tcp[2, 3] = tcp_offset_z
+        self._tcp_inv = np.linalg.inv(self._tcp)
         self._grip_pos = 0.0
         self._grip_target = 0
         self._grip_speed = 255
@@ -209,10 +151,11 @@ class KinematicPlant:
         return self._qd.copy()
 
     def fk(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
-        return ur3_forward_kinematics(q) @ self._tcp
+        return self.dh.forward(q) @ self._tcp
 
     def ik(self, t_base_tcp: NDArray[np.float64], q_near: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        return refine_ik(self.fk, t_base_tcp, q_near, _closest_ik(t_base_tcp, q_near, self._tcp))
+        t = np.asarray(t_base_tcp, dtype=np.float64) @ self._tcp_inv
+        return ur_closest_ik(self.dh, t, q_near, self.lower, self.upper)
 
     def tcp_pose(self) -> NDArray[np.float64]:
         t = self.fk(self._q)
@@ -250,6 +193,7 @@ class TwinPlant:
         q0: initial joints for a new arm.
         lock: the lock that guards the arm's PyBullet client; pass the one other users of the world share.
         gui: open the new world in PyBullet's GUI window (needs a display).
+        dh: the DH table of a new arm (nominal UR3 by default); an existing ``arm`` brings its own.
     """
 
     def __init__(
@@ -259,6 +203,7 @@ class TwinPlant:
         q0: NDArray[np.float64] | None = None,
         lock: threading.RLock | None = None,
         gui: bool = False,
+        dh: DHParameters | None = None,
     ) -> None:
         from metadp_deploy.sim.plant import UR3Plant
         from metadp_deploy.sim.world import SimConfig, SimWorld
@@ -266,12 +211,15 @@ class TwinPlant:
         self._owns_world = arm is None
         if arm is None:
             world = SimWorld(SimConfig(gui=gui))
-            arm = UR3Plant(world, q0=UR3_HOME if q0 is None else q0)
+            arm = UR3Plant(world, q0=UR3_HOME if q0 is None else q0, dh=UR3_DH if dh is None else dh)
         if not isinstance(arm, UR3Plant):
             raise TypeError(
                 f"TwinPlant: arm must be a metadp_deploy.sim.plant.UR3Plant, got {type(arm).__name__}"
             )
+        if dh is not None and dh != arm.dh:
+            raise ValueError("TwinPlant: dh differs from the DH table of the given arm")
         self.arm = arm
+        self.dh = arm.dh
         self.world = arm.world
         self.lock = lock or threading.RLock()
         self.lower = np.asarray(arm.lower, dtype=np.float64).copy()
@@ -304,9 +252,7 @@ class TwinPlant:
         return np.asarray(self.arm.fk(q), dtype=np.float64)
 
     def ik(self, t_base_tcp: NDArray[np.float64], q_near: NDArray[np.float64]) -> NDArray[np.float64] | None:
-        sol = self.arm.ik(t_base_tcp, q_near)
-        analytic = None if sol is None else np.asarray(sol, dtype=np.float64)
-        return refine_ik(self.fk, t_base_tcp, np.asarray(q_near, dtype=np.float64), analytic)
+        return self.arm.ik(t_base_tcp, q_near)
 
     def teleport(self, q: NDArray[np.float64]) -> None:
         self.arm.reset_joints(q)
@@ -325,10 +271,13 @@ class TwinPlant:
             self.world.close()
 
 
-def make_plant(kind: str, q0: NDArray[np.float64] | None = None) -> EmulatorPlant:
-    """``"twin"`` (PyBullet, default) or ``"kinematic"`` (fast, no physics)."""
+def make_plant(
+    kind: str, q0: NDArray[np.float64] | None = None, *, dh: DHParameters | None = None
+) -> EmulatorPlant:
+    """``"twin"`` (PyBullet, default) or ``"kinematic"`` (fast, no physics), with DH table ``dh`` (nominal
+    UR3 by default)."""
     if kind == "twin":
-        return TwinPlant(q0=q0)
+        return TwinPlant(q0=q0, dh=dh)
     if kind == "kinematic":
-        return KinematicPlant(q0)
+        return KinematicPlant(q0, dh=UR3_DH if dh is None else dh)
     raise ValueError(f"plant: expected 'twin' or 'kinematic', got {kind!r}")
