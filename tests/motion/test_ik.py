@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from metadp_deploy.motion import IKError, PandaKinematics, URKinematics, kinematics_for, plan_linear
-from metadp_deploy.motion.ik import ur_ik_candidates
+from metadp_deploy.motion.ik import UR3_DH, DHParameters, ur_closest_ik, ur_ik_candidates
 from metadp_deploy.motion.rotations import pose_to_matrix, quat_from_rotvec
 
 Q_UR = np.array([0.1, -1.2, 1.3, -1.5, -1.4, 0.3])
@@ -165,3 +165,77 @@ def test_bad_inputs_raise_value_errors() -> None:
         URKinematics("ur99")
     with pytest.raises(ValueError, match="T_flange_tcp"):
         URKinematics("ur3", T_flange_tcp=np.ones((4, 4)))
+
+
+# ---- the one UR IK on a DH table --------------------------------------------------------------------------
+
+CALIBRATED = UR3_DH.perturbed(
+    d=[0.003, 0.002, -0.002, 0.003, -0.003, 0.002],
+    a=[0.002, -0.003, 0.003, 0.002, -0.002, 0.002],
+    alpha=[0.004, -0.003, 0.003, -0.004, 0.003, -0.002],
+    theta=[0.003, -0.004, 0.003, 0.004, -0.002, 0.004],
+)
+
+
+@pytest.mark.parametrize("model", ["ur3", "ur3e", "ur5", "ur5e", "ur10", "ur10e"])
+def test_nominal_tables_match_ur_analytic_ik(model: str) -> None:
+    """The nominal tables are UR's: forward kinematics equal ur-analytic-ik's (an outside implementation)."""
+    ur_analytic_ik = pytest.importorskip("ur_analytic_ik")
+    dh = DHParameters.nominal(model)
+    assert dh.has_nominal_structure
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        q = rng.uniform(-math.pi, math.pi, 6)
+        ref = np.asarray(getattr(ur_analytic_ik, model).forward_kinematics(*q))
+        np.testing.assert_allclose(dh.forward(q), ref, atol=1e-12)
+
+
+def test_closed_form_finds_every_configuration() -> None:
+    """For random joints, one of the (up to 8) closed-form solutions is the joints themselves, and every
+    solution reaches the pose."""
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        q = rng.uniform(-math.pi, math.pi, 6)
+        t = UR3_DH.forward(q)
+        sols = ur_ik_candidates(UR3_DH, t)
+        assert 1 <= len(sols) <= 8
+        for s in sols:
+            np.testing.assert_allclose(UR3_DH.forward(s), t, atol=1e-9)
+        wrapped = np.abs((sols - q + math.pi) % (2 * math.pi) - math.pi).max(axis=1)
+        assert wrapped.min() < 1e-7
+
+
+def test_closest_ik_on_a_calibrated_table() -> None:
+    """A calibrated table (no closed form): the closest solution is refined on the exact model to 1e-10."""
+    rng = np.random.default_rng(5)
+    lo, hi = -2 * math.pi * np.ones(6), 2 * math.pi * np.ones(6)
+    assert not CALIBRATED.has_nominal_structure
+    for _ in range(50):
+        q = Q_UR + rng.uniform(-0.5, 0.5, 6)
+        t = CALIBRATED.forward(q)
+        sol = ur_closest_ik(CALIBRATED, t, q + 0.02, lo, hi)
+        assert sol is not None
+        np.testing.assert_allclose(sol, q, atol=1e-8)
+        # the nominal table misses the same pose by millimetres
+        nominal = ur_closest_ik(UR3_DH, t, q + 0.02, lo, hi)
+        assert nominal is not None
+        assert np.linalg.norm(CALIBRATED.forward(nominal)[:3, 3] - t[:3, 3]) > 1e-3
+
+
+def test_urkinematics_on_a_calibrated_table() -> None:
+    k = URKinematics("ur3", dh=CALIBRATED, T_flange_tcp=np.diag([1.0, 1.0, 1.0, 1.0]))
+    pose = k.forward(Q_UR)
+    np.testing.assert_allclose(k.forward(k.solve(pose, Q_UR + 0.01)), pose, atol=1e-9)
+    fitted = k.with_tcp_from_state(Q_UR, pose)
+    assert fitted.dh == CALIBRATED
+
+
+def test_dh_table_validation() -> None:
+    with pytest.raises(ValueError, match="DH d: expected 6 finite numbers"):
+        DHParameters(d=(0.1, 0.0, 0.0, 0.1, 0.1, float("nan")), a=(0.0,) * 6)
+    with pytest.raises(ValueError, match="DH a: expected 6"):
+        DHParameters(d=(0.1,) * 6, a=(0.0,) * 5)
+    with pytest.raises(ValueError, match="model"):
+        DHParameters.nominal("ur99")
+    with pytest.raises(TypeError, match="dh"):
+        URKinematics("ur3", dh=(1, 2, 3))  # type: ignore[arg-type]

@@ -66,6 +66,36 @@ def test_simulated_flange_matches_dh_model(rng: np.random.Generator) -> None:
             assert np.abs(T_tcp[:3, 3] - arm.fk(q)[:3, 3]).max() < 1e-6
 
 
+def test_a_calibrated_twin_arm_moves_with_its_own_dh_table(rng: np.random.Generator) -> None:
+    """A UR3Plant built from a perturbed DH table (theta offsets and non-nominal twists included): the
+    simulated link frames follow that table, and the plant's IK solves on it."""
+    from metadp_deploy.motion.ik import UR3_DH
+    from metadp_deploy.sim.plant import UR3_HOME, UR3Plant
+    from metadp_deploy.sim.world import SimWorld, pose_to_matrix
+
+    dh = UR3_DH.perturbed(
+        d=[0.003, 0.002, -0.002, 0.003, -0.003, 0.002],
+        a=[0.002, -0.003, 0.003, 0.002, -0.002, 0.002],
+        alpha=[0.004, -0.003, 0.003, -0.004, 0.003, -0.002],
+        theta=[0.003, -0.004, 0.003, 0.004, -0.002, 0.004],
+    )
+    with SimWorld() as world:
+        arm = UR3Plant(world, dh=dh)
+        for q in [np.zeros(6)] + [rng.uniform(-math.pi, math.pi, 6) for _ in range(10)]:
+            arm.reset_joints(q)
+            T_sim = pose_to_matrix(arm.flange_pose())
+            T_dh = dh.forward(q)
+            assert np.abs(T_sim[:3, 3] - T_dh[:3, 3]).max() < 1e-6
+            assert np.abs(T_sim[:3, :3] - T_dh[:3, :3]).max() < 1e-6
+            # and it is not the nominal arm
+            assert np.abs(T_sim[:3, 3] - ur3_model.dh_fk(q)[:3, 3]).max() > 1e-3
+        for _ in range(5):
+            q = UR3_HOME + rng.uniform(-0.4, 0.4, 6)
+            sol = arm.ik(arm.fk(q), q + 0.01)
+            assert sol is not None
+            np.testing.assert_allclose(sol, q, atol=1e-8)
+
+
 def test_analytic_ik_round_trip(rng: np.random.Generator) -> None:
     from metadp_deploy.sim.plant import UR3_HOME, UR3Plant
     from metadp_deploy.sim.world import SimWorld

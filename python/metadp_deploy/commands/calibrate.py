@@ -167,8 +167,8 @@ def _open_rig(
     from metadp_deploy.calibration.board import BoardSpec
     from metadp_deploy.calibration.twin import table_collision_check
     from metadp_deploy.cameras.realsense import RealSenseCamera
-    from metadp_deploy.motion import kinematics_for
     from metadp_deploy.robots.factory import RobotConfig, connect_robot
+    from metadp_deploy.runtime.deployment import kinematics_for_robot
 
     if camera_name is None:
         raise ValueError("--camera: required for a real rig")
@@ -183,8 +183,7 @@ def _open_rig(
     except BaseException:
         robot.disconnect()
         raise
-    state = robot.read_state()
-    kin = kinematics_for(robot_name, max_joint_step=2.5).with_tcp_from_state(state.q, state.tcp_pose)  # type: ignore[arg-type]
+    kin = kinematics_for_robot(robot, max_joint_step=2.5)
     board = spec or BoardSpec()
     pts = np.zeros((1, 3)) if mount is None else mount[:3, 3].reshape(1, 3)
     check = table_collision_check(kin, pts, table_z=args.table_z)

@@ -20,9 +20,13 @@ import abc
 import dataclasses
 import logging
 from types import TracebackType
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from metadp_deploy.motion.ik import DHParameters
 
 logger = logging.getLogger(__name__)
 
@@ -124,6 +128,12 @@ class Robot(abc.ABC):
     @abc.abstractmethod
     def joint_velocity_limits(self) -> NDArray[np.float64]:
         """``(dof,)`` maximum joint speed, rad/s."""
+
+    @property
+    def calibrated_dh(self) -> DHParameters | None:
+        """The arm's own DH table as the robot reports it (a UR controller's factory calibration, read at
+        :meth:`connect`), or None: the model's nominal kinematics apply (the default)."""
+        return None
 
     # ---- lifecycle ------------------------------------------------------------------------------------
     @abc.abstractmethod

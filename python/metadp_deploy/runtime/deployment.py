@@ -152,16 +152,24 @@ class DeployedNodes:
             self.shared_session = None
 
 
-def kinematics_for_robot(robot: Robot) -> ArmKinematics:
-    """Kinematics of a connected robot: its model's solver, tool transform fitted to the reported TCP pose."""
+def kinematics_for_robot(robot: Robot, *, max_joint_step: float = 0.5) -> ArmKinematics:
+    """Kinematics of a connected robot (the one place that builds them for a robot).
+
+    Its model's solver on the robot's own DH table where it reports one (:attr:`Robot.calibrated_dh`: a UR
+    controller's factory calibration), the nominal table otherwise; the robot's joint limits; the tool
+    transform fitted to the reported TCP pose. ``max_joint_step`` (rad) is the largest joint change one
+    solve may make.
+    """
     state = robot.read_state()
     kin: ArmKinematics
     if robot.name in ("ur3", "ur3e"):
         lo, hi = robot.joint_limits
-        kin = URKinematics(robot.name, lower=lo, upper=hi)
+        dh = robot.calibrated_dh
+        kin = URKinematics(robot.name, dh=dh, lower=lo, upper=hi, max_joint_step=max_joint_step)
+        logger.info("%s: kinematics on the %s DH table", robot, "nominal" if dh is None else "calibrated")
     elif robot.name == "panda":
         lo, hi = robot.joint_limits
-        kin = PandaKinematics(lower=lo, upper=hi)
+        kin = PandaKinematics(lower=lo, upper=hi, max_joint_step=max_joint_step)
     else:
         raise ValueError(f"robot: no kinematics for model {robot.name!r} (expected ur3, ur3e or panda)")
     return kin.with_tcp_from_state(state.q, state.tcp_pose)

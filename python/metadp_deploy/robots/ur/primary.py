@@ -23,6 +23,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from metadp_deploy.motion.ik import DHParameters
 from metadp_deploy.robots.ur.constants import SECONDARY_PORT
 
 logger = logging.getLogger(__name__)
@@ -137,7 +138,9 @@ class CartesianInfo:
 
 @dataclasses.dataclass(frozen=True)
 class KinematicsInfo:
-    """Sub-package 5: the (calibrated) DH parameters, each ``(6,)``."""
+    """Sub-package 5: the arm's (factory-calibrated) DH table, each ``(6,)``: joint offsets ``dh_theta``
+    (rad), ``dh_a`` and ``dh_d`` (metres), ``dh_alpha`` (rad), as URCL's ``kinematics_info.cpp`` reads
+    them."""
 
     checksum: tuple[int, ...]
     dh_theta: NDArray[np.float64]
@@ -145,6 +148,19 @@ class KinematicsInfo:
     dh_d: NDArray[np.float64]
     dh_alpha: NDArray[np.float64]
     calibration_status: int
+
+    def dh_parameters(self) -> DHParameters:
+        """The table as :class:`~metadp_deploy.motion.ik.DHParameters` (what the IK takes).
+
+        Raises:
+            PrimaryProtocolError: a value is NaN or infinite.
+        """
+        try:
+            return DHParameters(
+                d=tuple(self.dh_d), a=tuple(self.dh_a), alpha=tuple(self.dh_alpha), theta=tuple(self.dh_theta)
+            )
+        except ValueError as exc:
+            raise PrimaryProtocolError(f"kinematics info: {exc}") from exc
 
 
 @dataclasses.dataclass(frozen=True)
@@ -343,6 +359,8 @@ class PrimaryClient:
         self._cond = threading.Condition()
         self.version: VersionMessage | None = None
         self.state: PrimaryState | None = None
+        #: the last KinematicsInfo seen (not every state message carries one)
+        self.kinematics: KinematicsInfo | None = None
         self.texts: collections.deque[TextMessage] = collections.deque(maxlen=500)
         self._text_count = 0
         self.error: str | None = None
@@ -406,6 +424,8 @@ class PrimaryClient:
                             logger.debug("controller message: %s", msg.text)
                         elif isinstance(msg, PrimaryState):
                             self.state = msg
+                            if msg.kinematics is not None:
+                                self.kinematics = msg.kinematics
                         self._cond.notify_all()
         except (OSError, ConnectionError, PrimaryProtocolError) as exc:
             with self._cond:
@@ -437,6 +457,13 @@ class PrimaryClient:
                 if left <= 0 or self.error is not None:
                     return None
                 self._cond.wait(left)
+
+    def wait_kinematics(self, timeout: float) -> KinematicsInfo | None:
+        """The controller's KinematicsInfo (the calibrated DH table), waiting up to ``timeout`` s for the
+        first state message that carries one; None when none came (or the link failed)."""
+        with self._cond:
+            self._cond.wait_for(lambda: self.kinematics is not None or self.error is not None, timeout)
+            return self.kinematics
 
     def send_script(self, program: str) -> None:
         """Send a URScript program (every line newline-terminated, as the controller requires).

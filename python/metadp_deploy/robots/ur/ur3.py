@@ -55,6 +55,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from metadp_deploy.motion.ik import DHParameters
 from metadp_deploy.robots.base import (
     DeviceAlreadyConnectedError,
     DeviceNotConnectedError,
@@ -87,7 +88,7 @@ from metadp_deploy.robots.ur.constants import (
     RobotMode,
 )
 from metadp_deploy.robots.ur.dashboard import DashboardClient
-from metadp_deploy.robots.ur.primary import PrimaryClient
+from metadp_deploy.robots.ur.primary import PrimaryClient, PrimaryProtocolError
 from metadp_deploy.robots.ur.realtime import (
     FRAME_LENGTHS,
     FrameSplitter,
@@ -307,6 +308,13 @@ class UR3(Robot):
         self._program_end_reason = ""
         self._stopped_by_user = False
         self._texts_at_start = 0
+        self._dh: DHParameters | None = None
+
+    @property
+    def calibrated_dh(self) -> DHParameters | None:
+        """The controller's calibrated DH table (primary-interface KinematicsInfo, read at :meth:`connect`);
+        None when the controller sent none (the nominal UR3 table then applies)."""
+        return self._dh
 
     # ---- limits ---------------------------------------------------------------------------------------
     @property
@@ -382,6 +390,7 @@ class UR3(Robot):
             self._thread = threading.Thread(target=self._servo_loop, name="ur3-servo", daemon=True)
             self._thread.start()
             first = self.wait_state(timeout=cfg.connect_timeout)
+            self._dh = self._read_calibration(self.primary, cfg.connect_timeout)
             rt_state = self._rt_state
             if rt_state is not None and rt_state.length != expected:
                 logger.warning(
@@ -412,6 +421,24 @@ class UR3(Robot):
         except BaseException:
             self._teardown()
             raise
+
+    def _read_calibration(self, primary: PrimaryClient, timeout: float) -> DHParameters | None:
+        """The calibrated DH table from the primary interface's KinematicsInfo (None, with a warning, when
+        none arrives within ``timeout`` s).
+
+        Raises:
+            ConnectionError: the reported table is not finite (never move on it).
+        """
+        info = primary.wait_kinematics(timeout)
+        if info is None:
+            logger.warning("%s: no KinematicsInfo from the controller; using the nominal UR3 DH table", self)
+            return None
+        try:
+            dh = info.dh_parameters()
+        except PrimaryProtocolError as exc:
+            raise ConnectionError(f"{self}: the controller's calibrated kinematics are bad: {exc}") from exc
+        logger.info("%s: calibrated DH table (status %d) from the controller", self, info.calibration_status)
+        return dh
 
     def disconnect(self) -> None:
         """Stop the control program (the arm brakes), stop the threads and close every connection."""
