@@ -8,8 +8,9 @@
    the frame is a ``FAULT``;
 2. in ``FAULT`` / ``RECOVERING`` / with the e-stop latched: send nothing, drop the motion, publish the state;
 3. if the watchdog has expired while moving: brake along the path to rest (jerk-limited), ``HOLDING``;
-4. if a motion is active: sample the trajectory at ``n · period``, solve IK from the last setpoint (branch
-   kept), and send the setpoint; on arrival command the gripper, wait for it, and report ``arrived``;
+4. if a motion is active: send the joint path's sample at ``n · period`` (the path the safety check solved
+   when the target was accepted; no IK in the loop), and on arrival command the gripper, wait for it, and
+   report ``arrived``;
 5. otherwise hold (send the last setpoint again).
 
 Every setpoint goes through one function that checks the e-stop latch and the arm state under the command
@@ -37,7 +38,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from metadp_deploy.motion import ArmKinematics, IKError, LinearTrajectory
+from metadp_deploy.motion import ArmKinematics, JointPath, LinearTrajectory
+from metadp_deploy.motion.joint_path import brake_along
 from metadp_deploy.motion.rotations import quat_angle
 from metadp_deploy.robots.base import (
     DeviceNotConnectedError,
@@ -49,7 +51,13 @@ from metadp_deploy.robots.base import (
 )
 from metadp_deploy.runtime.arm_state import ArmState, ArmStateMachine, ArmStatus
 from metadp_deploy.runtime.messages import MotionStatus, MotionTarget
-from metadp_deploy.runtime.safety import EStopLatch, SafetyConfig, TargetRefused, Watchdog, check_target
+from metadp_deploy.runtime.safety import (
+    EStopLatch,
+    SafetyConfig,
+    TargetRefused,
+    Watchdog,
+    check_target,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -85,10 +93,18 @@ class DriverConfig:
 
 @dataclasses.dataclass
 class _Motion:
+    """One motion of the loop.
+
+    ``traj`` is the Cartesian plan and ``path`` its joints at the servo period (``path.times (n,)``,
+    ``path.qs (n, dof)``), solved once by the safety check; the loop streams ``path``. A homing motion has a
+    ruckig ``joint_traj`` instead.
+    """
+
     target: MotionTarget
     traj: LinearTrajectory
     plan_time: float
-    joint_traj: Any = None  # a ruckig Trajectory in joint space (homing), instead of ``traj``
+    path: JointPath | None = None
+    joint_traj: Any = None  # a ruckig Trajectory in joint space (homing), instead of ``traj``/``path``
     braking: bool = False
     cycle: int = 0
     t_start: float = 0.0
@@ -381,7 +397,7 @@ class DriverCore:
                 raise TargetRefused("no_state", "no robot state yet")
             q_now = q_cmd if q_cmd is not None else state.q
             tcp_now = self.kin.forward(q_now)
-            traj, _ = check_target(
+            traj, path = check_target(
                 target,
                 config=self.config.safety,
                 kin=self.kin,
@@ -399,7 +415,7 @@ class DriverCore:
             self._emit(status)
             return status
         plan_time = time.perf_counter() - t0
-        motion = _Motion(target=target, traj=traj, plan_time=plan_time)
+        motion = _Motion(target=target, traj=traj, plan_time=plan_time, path=path)
         with self._lock:
             self._pending = motion
         self.stats.accepted += 1
@@ -601,17 +617,7 @@ class DriverCore:
         arm = self.arm.status
         silent = self.watchdog.expired() if motion is not None else None
         if silent and motion is not None and not motion.braking and motion.joint_traj is None:
-            t = motion.cycle * self.period
-            motion.traj = motion.traj.brake(t)
-            motion.cycle = 0
-            motion.braking = True
-            self.stats.holds += 1
-            self.arm.to(ArmState.HOLDING, f"watchdog: {silent}; braking along the path", kind="watchdog")
-            self._emit(
-                MotionStatus(
-                    target_id=motion.target.target_id, state="holding", reason=f"holding:watchdog: {silent}"
-                )
-            )
+            self._brake(motion, silent)
         if motion is None:
             if arm.state is ArmState.HOLDING and arm.kind == "watchdog" and not self.watchdog.expired():
                 self.arm.to(ArmState.IDLE, "heartbeats are back")
@@ -633,6 +639,23 @@ class DriverCore:
             self._arm_step(motion, state)
         else:
             self._gripper_step(motion, state)
+
+    def _brake(self, motion: _Motion, silent: str) -> None:
+        """Watchdog: replace the rest of ``motion`` by a jerk-limited stop along the same line, on the joints
+        already solved for it (:func:`~metadp_deploy.motion.joint_path.brake_along`); ``HOLDING``."""
+        if motion.path is None:
+            raise RuntimeError("a straight-line motion without its joint path")
+        t = motion.cycle * self.period
+        motion.traj, motion.path = brake_along(motion.path, motion.traj, t, self.period)
+        motion.cycle = 0
+        motion.braking = True
+        self.stats.holds += 1
+        self.arm.to(ArmState.HOLDING, f"watchdog: {silent}; braking along the path", kind="watchdog")
+        self._emit(
+            MotionStatus(
+                target_id=motion.target.target_id, state="holding", reason=f"holding:watchdog: {silent}"
+            )
+        )
 
     def _hold(self, motion: _Motion, kind: str, cause: str) -> None:
         """End ``motion`` in ``HOLDING(kind)`` (the arm holds the last setpoint under the host's control)."""
@@ -658,15 +681,12 @@ class DriverCore:
             self.arm.fault("tracking", cause)
             self._fail_active(f"fault:tracking: {cause}", state="fault")
             return
-        try:
-            q = self.kin.solve(motion.traj.sample(t).pose, self._q_cmd)
-        except IKError as exc:  # pre-checked; reaching this means the model and the path disagree
-            self._send(self._q_cmd)
-            self._hold(motion, "ik", f"IK failed during the motion: {exc}")
-            return
+        if motion.path is None:
+            raise RuntimeError("a straight-line motion without its joint path")
+        q = motion.path.at(t)
         self._send(q)
         self._q_cmd = q
-        if t >= motion.traj.duration:
+        if t >= motion.path.duration - 1e-9:
             if motion.braking:
                 self._fail_active(f"holding:watchdog: {self.arm.status.cause}", state="holding")
                 return

@@ -24,10 +24,12 @@ from metadp_deploy.motion import (
     ArmKinematics,
     CartesianLimits,
     IKError,
+    JointPath,
     LinearTrajectory,
     PlanningError,
     plan_linear,
 )
+from metadp_deploy.motion.joint_path import sample_times
 from metadp_deploy.runtime.messages import MotionTarget
 
 F64 = NDArray[np.float64]
@@ -90,23 +92,26 @@ class SafetyConfig:
                 raise ValueError(f"{name}: expected a positive number, got {v}")
 
 
-def joint_path(traj: LinearTrajectory, kin: ArmKinematics, q_start: F64, period: float) -> tuple[F64, F64]:
+def joint_path(traj: LinearTrajectory, kin: ArmKinematics, q_start: F64, period: float) -> JointPath:
     """IK of ``traj`` sampled every ``period`` s (as the servo loop will), keeping the branch of ``q_start``.
 
+    The only IK of a motion: the driver streams these samples (:meth:`JointPath.at`) and solves nothing in
+    its loop.
+
     Returns:
-        ``(times (n,), q (n, dof))``; the last row is the goal.
+        the path: ``times (n,)`` = ``period, 2 period, ...``, the last one ``traj.duration``; ``qs (n, dof)``,
+        the last row the goal; ``q_start``.
 
     Raises:
         IKError: a sample has no acceptable solution.
     """
-    n = max(1, math.ceil(traj.duration / period))
-    times = np.minimum(np.arange(1, n + 1) * period, traj.duration)
-    qs = np.empty((n, kin.dof))
+    times = sample_times(traj.duration, period)
+    qs = np.empty((times.size, kin.dof))
     q = q_start
     for i, t in enumerate(times):
         q = kin.solve(traj.sample(float(t)).pose, q)
         qs[i] = q
-    return times, qs
+    return JointPath(times, qs, np.array(q_start, dtype=np.float64))
 
 
 def check_target(
@@ -119,7 +124,7 @@ def check_target(
     joint_velocity_limits: F64,
     period: float,
     now: float | None = None,
-) -> tuple[LinearTrajectory, F64]:
+) -> tuple[LinearTrajectory, JointPath]:
     """Run every check on ``target`` and plan its motion.
 
     Args:
@@ -133,7 +138,8 @@ def check_target(
         now: ``time.time()`` (for the age check).
 
     Returns:
-        ``(trajectory, joint path (n, dof))``.
+        ``(trajectory, joint path)``: the Cartesian plan and its IK at the servo period, which the driver
+        executes as is.
 
     Raises:
         TargetRefused: a check failed (``reason``: ``sender``, ``stale``, ``workspace``, ``speed``, ``ik``,
@@ -176,9 +182,10 @@ def check_target(
             "duration", f"motion would take {traj.duration:.1f} s (max {config.max_motion_duration} s)"
         )
     try:
-        times, qs = joint_path(traj, kin, q_now, period)
+        path = joint_path(traj, kin, q_now, period)
     except IKError as exc:
         raise TargetRefused("ik", f"not reachable along the straight line: {exc}") from exc
+    times, qs = path.times, path.qs
     prev = np.vstack([q_now[None], qs[:-1]])
     dt = np.diff(np.concatenate([[0.0], times]))
     dt = np.where(dt > 0, dt, period)
@@ -202,7 +209,7 @@ def check_target(
             f"joint {j} would accelerate at {acc[i, j]:.1f} rad/s² "
             f"(limit {config.max_joint_acceleration} rad/s²)",
         )
-    return traj, qs
+    return traj, path
 
 
 class Watchdog:
