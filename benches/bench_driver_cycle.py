@@ -3,7 +3,8 @@ revision (any git revision, given with ``--baseline``).
 
 The baseline solved IK in every cycle; this tree streams the joint path the safety check solved when it
 accepted the target. Both run the same job in their own process: a UR3 controller emulator (kinematic plant,
-real-time clock, loopback) driven through the project's UR3 client by :class:`DriverCore`, back-and-forth
+real-time clock, loopback; a process of its own, this tree's) driven through the project's UR3 client by
+:class:`DriverCore`, back-and-forth
 6 cm moves; the driver's ``stats.cycle_times`` (the compute after ``wait_state`` returned, so the robot's own
 pacing is not in it) is kept for the cycles of the motions only. Workers alternate (baseline, tree, baseline,
 ...) so load drifts hit both alike. A second table times the per-cycle call itself in this tree:
@@ -34,45 +35,56 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _worker(moves: int) -> dict[str, Any]:
-    from metadp_deploy.robots.ur.ur3 import UR3
+def _worker(moves: int, ports: dict[str, int]) -> dict[str, Any]:
+    from metadp_deploy.robots.ur.ur3 import UR3, UR3Config
     from metadp_deploy.runtime.driver import DriverConfig, DriverCore
     from metadp_deploy.runtime.embedded import kinematics_for_robot
     from metadp_deploy.runtime.messages import MotionStatus, MotionTarget, Sequencer
-    from metadp_deploy.sim.ur_emulator import EmulatorConfig, EmulatorPorts, UREmulator
 
     samples: list[float] = []
-    with UREmulator(EmulatorConfig(ports=EmulatorPorts.free(), plant="kinematic")) as emu:
-        robot = UR3(emu.client_config(gripper=False, stale_periods=60.0, read_timeout_ms=200))
-        robot.connect()
-        statuses: list[MotionStatus] = []
-        core = DriverCore(robot, kinematics_for_robot(robot), DriverConfig(), on_status=statuses.append)
-        seq = Sequencer("controller")
-        for role in core.config.safety.watched_roles:
-            core.heartbeat(role)
-        core.start()
-        try:
-            core.wait_connected(5.0)
-            home = robot.read_state().tcp_pose.copy()
-            for k in range(moves):
-                goal = home.copy()
-                goal[:3] += (0.06, -0.04, 0.03) if k % 2 == 0 else (0.0, 0.0, 0.0)
-                statuses.clear()
-                core.stats.cycle_times.clear()
-                st = core.submit(seq.stamp(MotionTarget(target_id=k + 1, pose=goal, gripper_open=True)))
-                if st.state != "accepted":
-                    raise RuntimeError(f"target refused: {st.reason}")
-                deadline = time.monotonic() + 20.0
-                while not any(s.state in ("arrived", "holding", "fault") for s in statuses):
-                    if time.monotonic() > deadline:
-                        raise RuntimeError("motion did not finish")
-                    for role in core.config.safety.watched_roles:
-                        core.heartbeat(role)
-                    time.sleep(0.02)
-                samples.extend(core.stats.cycle_times)
-        finally:
-            core.close()
-            robot.disconnect()
+    config = UR3Config(
+        host="127.0.0.1",
+        realtime_port=ports["realtime"],
+        primary_port=ports["primary"],
+        secondary_port=ports["secondary"],
+        dashboard_port=ports["dashboard"],
+        gripper=False,
+        stale_periods=60.0,
+        read_timeout_ms=200,
+    )
+    robot = UR3(config)
+    robot.connect()
+    statuses: list[MotionStatus] = []
+    # On a loaded host the emulator's arm can lag the setpoints by more than the default 5 cm tracking
+    # limit, which would stop the benchmark.
+    cfg = DriverConfig(tracking_limit=0.3)
+    core = DriverCore(robot, kinematics_for_robot(robot), cfg, on_status=statuses.append)
+    seq = Sequencer("controller")
+    for role in core.config.safety.watched_roles:
+        core.heartbeat(role)
+    core.start()
+    try:
+        core.wait_connected(5.0)
+        home = robot.read_state().tcp_pose.copy()
+        for k in range(moves):
+            goal = home.copy()
+            goal[:3] += (0.06, -0.04, 0.03) if k % 2 == 0 else (0.0, 0.0, 0.0)
+            statuses.clear()
+            core.stats.cycle_times.clear()
+            st = core.submit(seq.stamp(MotionTarget(target_id=k + 1, pose=goal, gripper_open=True)))
+            if st.state != "accepted":
+                raise RuntimeError(f"target refused: {st.reason}")
+            deadline = time.monotonic() + 20.0
+            while not any(s.state in ("arrived", "holding", "fault") for s in statuses):
+                if time.monotonic() > deadline:
+                    raise RuntimeError("motion did not finish")
+                for role in core.config.safety.watched_roles:
+                    core.heartbeat(role)
+                time.sleep(0.02)
+            samples.extend(core.stats.cycle_times)
+    finally:
+        core.close()
+        robot.disconnect()
     arr = np.asarray(samples) * 1e6
     return {
         "cycles": int(arr.size),
@@ -123,16 +135,28 @@ def _export(rev: str, dest: Path) -> Path:
 
 
 def _run(src: Path, moves: int) -> dict[str, Any]:
-    env = {**os.environ, "PYTHONPATH": str(src)}
-    out = subprocess.run(
-        [sys.executable, __file__, "--worker", "--moves", str(moves)],
-        env=env,
-        check=True,
-        capture_output=True,
-        text=True,
-        cwd=tempfile.gettempdir(),
-    ).stdout
-    result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+    """One worker on the package at ``src``, against a fresh emulator process (this tree's)."""
+    emu_cmd = [sys.executable, "-m", "metadp_deploy.cli", "-q", "emulate", "ur3", "--json", "--ports", "free"]
+    emu_cmd += ["--plant", "kinematic"]
+    tree_env = {**os.environ, "PYTHONPATH": str(ROOT / "python")}
+    emu = subprocess.Popen(emu_cmd, stdout=subprocess.PIPE, text=True, env=tree_env)
+    try:
+        if emu.stdout is None or not (line := emu.stdout.readline()):
+            raise RuntimeError("emulator did not start")
+        ports = json.loads(line)
+        proc = subprocess.run(
+            [sys.executable, __file__, "--worker", "--moves", str(moves), "--ports", json.dumps(ports)],
+            env={**os.environ, "PYTHONPATH": str(src)},
+            capture_output=True,
+            text=True,
+            cwd=tempfile.gettempdir(),
+        )
+    finally:
+        emu.terminate()
+        emu.wait(10)
+    if proc.returncode != 0:
+        raise RuntimeError(f"worker on {src} failed:\n{proc.stderr[-3000:]}")
+    result: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
     return result
 
 
@@ -142,9 +166,10 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--moves", type=int, default=8)
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--ports", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
-        print(json.dumps(_worker(args.moves)))
+        print(json.dumps(_worker(args.moves, json.loads(args.ports))))
         return
     if not args.baseline:
         ap.error("--baseline REV is required")
