@@ -5,7 +5,7 @@ The baseline solved IK in every cycle; this tree streams the joint path the safe
 accepted the target. Both run the same job in their own process: a UR3 controller emulator (kinematic plant,
 real-time clock, loopback; a process of its own, this tree's) driven through the project's UR3 client by
 :class:`DriverCore`, back-and-forth
-6 cm moves; the driver's ``stats.cycle_times`` (the compute after ``wait_state`` returned, so the robot's own
+8 cm moves; the driver's ``stats.cycle_times`` (the compute after ``wait_state`` returned, so the robot's own
 pacing is not in it) is kept for the cycles of the motions only. Workers alternate (baseline, tree, baseline,
 ...) so load drifts hit both alike. A second table times the per-cycle call itself in this tree:
 ``kin.solve`` of the trajectory sample (what the baseline did) against ``JointPath.at``.

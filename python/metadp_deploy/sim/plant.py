@@ -502,6 +502,21 @@ class ArmPlant(abc.ABC):
         )
 
 
+def _load_arm(world: SimWorld, path: Path) -> int:
+    """Load a fixed-base arm URDF (inertia from the file, no link damping); returns the body id."""
+    body = int(
+        world.p.loadURDF(
+            str(path),
+            useFixedBase=True,
+            flags=world.p.URDF_USE_INERTIA_FROM_FILE,
+            physicsClientId=world.client,
+        )
+    )
+    for j in range(world.p.getNumJoints(body, physicsClientId=world.client)):
+        world.p.changeDynamics(body, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=world.client)
+    return body
+
+
 def _joint_index(world: SimWorld, body: int) -> dict[str, int]:
     out: dict[str, int] = {}
     for j in range(world.p.getNumJoints(body, physicsClientId=world.client)):
@@ -545,13 +560,13 @@ class UR3Plant(ArmPlant):
             path = urdf or ur3_model.urdf_path()
             if not path.is_file():
                 raise FileNotFoundError(f"UR3 URDF not found: {path}")
-            body = self._load(world, path)
+            body = _load_arm(world, path)
         else:
             # PyBullet loads URDFs from files only: write this table's model to a temporary one.
             with tempfile.TemporaryDirectory(prefix="metadp-ur3-") as tmp:
                 path = Path(tmp) / ur3_model.URDF_NAME
                 path.write_text(ur3_model.build_urdf(dh))
-                body = self._load(world, path)
+                body = _load_arm(world, path)
         idx = _joint_index(world, body)
         joints = [idx[n] for n in ur3_model.JOINT_NAMES]
         super().__init__(world, body, joints, tcp_link=idx["link:tcp"], flange_link=idx["link:flange"])
@@ -559,27 +574,12 @@ class UR3Plant(ArmPlant):
         self.upper = ur3_model.JOINT_UPPER.copy()
         self.velocity_limits = ur3_model.VELOCITY_LIMITS.copy()
         self.effort_limits = ur3_model.EFFORT_LIMITS.copy()
-        for j in range(world.p.getNumJoints(body, physicsClientId=world.client)):
-            world.p.changeDynamics(
-                body, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=world.client
-            )
         self.gripper = Gripper(
             world, body, [idx["left_finger_joint"], idx["right_finger_joint"]], ROBOTIQ_2F85
         )
         self._tcp = ur3_model.tcp_transform()
         self._tcp_inv = np.linalg.inv(self._tcp)
         self.reset_joints(UR3_HOME if q0 is None else q0)
-
-    @staticmethod
-    def _load(world: SimWorld, path: Path) -> int:
-        return int(
-            world.p.loadURDF(
-                str(path),
-                useFixedBase=True,
-                flags=world.p.URDF_USE_INERTIA_FROM_FILE,
-                physicsClientId=world.client,
-            )
-        )
 
     def fk(self, q: ArrayLike) -> NDArray[np.float64]:
         """``T_base_tcp`` (4×4) of the arm's DH table plus the gripper's TCP offset."""
@@ -612,14 +612,7 @@ class PandaPlant(ArmPlant):
         import pybullet_data
 
         urdf = Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
-        body = int(
-            world.p.loadURDF(
-                str(urdf),
-                useFixedBase=True,
-                flags=world.p.URDF_USE_INERTIA_FROM_FILE,
-                physicsClientId=world.client,
-            )
-        )
+        body = _load_arm(world, urdf)
         idx = _joint_index(world, body)
         joints = [idx[f"panda_joint{i}"] for i in range(1, 8)]
         super().__init__(
@@ -630,10 +623,6 @@ class PandaPlant(ArmPlant):
         self.upper = np.array([i[9] for i in info])
         self.velocity_limits = np.array([i[11] for i in info])
         self.effort_limits = np.array([i[10] for i in info])
-        for j in range(world.p.getNumJoints(body, physicsClientId=world.client)):
-            world.p.changeDynamics(
-                body, j, linearDamping=0.0, angularDamping=0.0, physicsClientId=world.client
-            )
         self.gripper = Gripper(
             world, body, [idx["panda_finger_joint1"], idx["panda_finger_joint2"]], FRANKA_HAND
         )
