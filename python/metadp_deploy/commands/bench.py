@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from metadp_deploy.commands.options import add_json
+from metadp_deploy.commands.options import add_denoise_steps, add_json, denoise_steps_problem
 
 HELP = "benchmark the runtime: e2e (per-stage keypose latency), transport (Zenoh), servo (loop jitter)"
 
@@ -16,9 +16,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("what", choices=("e2e", "transport", "servo"), help="which benchmark")
     parser.add_argument("--keyposes", type=int, default=20, help="e2e: keyposes to time (default 20)")
     parser.add_argument("--checkpoint", type=Path, help="e2e: checkpoint (default: the packaged one)")
-    parser.add_argument(
-        "--denoise-steps", type=int, default=0, help="e2e: denoising steps (default: checkpoint's)"
-    )
+    add_denoise_steps(parser, "e2e: denoising steps per keypose")
     parser.add_argument(
         "--messages", type=int, default=300, help="transport: messages per kind (default 300)"
     )
@@ -49,8 +47,8 @@ def main(args: argparse.Namespace) -> int:
         for name in ("keyposes", "messages", "seconds")
         if not getattr(args, name) > 0
     ]
-    if args.denoise_steps < 0:
-        problems.append(f"--denoise-steps: expected >= 0 (0: the checkpoint's), got {args.denoise_steps}")
+    if (problem := denoise_steps_problem(args.denoise_steps)) is not None:
+        problems.append(problem)
     if problems:
         raise UsageError("; ".join(problems))
     result: dict[str, object]

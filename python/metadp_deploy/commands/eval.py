@@ -45,12 +45,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--policy", choices=("metadp", "expert"), default="metadp", help="policy (default metadp)"
     )
-    parser.add_argument(
-        "--denoise-steps",
-        type=int,
-        default=0,
-        help="denoising steps per keypose (0: the checkpoint's; default)",
-    )
+    options.add_denoise_steps(parser)
     options.add_device(parser)
     parser.add_argument(
         "--backend",
@@ -113,8 +108,8 @@ def main(args: argparse.Namespace) -> int:
 
     if args.episodes < 1 or args.runs < 1:
         raise UsageError(f"--episodes/--runs: expected >= 1, got {args.episodes}/{args.runs}")
-    if args.denoise_steps < 0:
-        raise UsageError(f"--denoise-steps: expected >= 0 (0: the checkpoint's), got {args.denoise_steps}")
+    if (problem := options.denoise_steps_problem(args.denoise_steps)) is not None:
+        raise UsageError(problem)
     device = options.resolve_device(args.device)
     out_dir: Path | None = args.out
     report_dir: Path | None = args.report if args.report is not None else out_dir

@@ -74,6 +74,16 @@ def resolve_device(name: str) -> str:
     return name
 
 
+def add_denoise_steps(parser: argparse.ArgumentParser, what: str = "denoising steps per keypose") -> None:
+    """``--denoise-steps`` (0: the checkpoint's); check it with :func:`denoise_steps_problem`."""
+    parser.add_argument("--denoise-steps", type=int, default=0, help=f"{what} (0: the checkpoint's; default)")
+
+
+def denoise_steps_problem(value: int) -> str | None:
+    """The usage problem of a ``--denoise-steps`` value, or None when it is valid."""
+    return None if value >= 0 else f"--denoise-steps: expected >= 0 (0: the checkpoint's), got {value}"
+
+
 def add_seed(parser: argparse.ArgumentParser, default: int, what: str) -> None:
     """``--seed`` with its default and what it seeds."""
     parser.add_argument("--seed", type=int, default=default, help=f"{what} (default {default})")

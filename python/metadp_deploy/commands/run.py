@@ -61,12 +61,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default="metadp",
         help="metadp (the checkpoint) or expert (the twin's scripted expert, a reference run)",
     )
-    parser.add_argument(
-        "--denoise-steps",
-        type=int,
-        default=0,
-        help="denoising steps per keypose (0: the checkpoint's; default)",
-    )
+    options.add_denoise_steps(parser)
     parser.add_argument(
         "--max-keyposes", type=int, default=25, help="keyposes per episode at most (default 25)"
     )
@@ -320,8 +315,8 @@ def preflight(args: argparse.Namespace) -> list[str]:
         problems.append(f"--episodes: expected >= 1, got {args.episodes}")
     if not 1 <= args.max_keyposes <= 25:
         problems.append(f"--max-keyposes: expected 1..25, got {args.max_keyposes}")
-    if args.denoise_steps < 0:
-        problems.append(f"--denoise-steps: expected >= 0 (0: the checkpoint's), got {args.denoise_steps}")
+    if (problem := options.denoise_steps_problem(args.denoise_steps)) is not None:
+        problems.append(problem)
     if args.checkpoint is not None and not args.checkpoint.is_dir():
         problems.append(f"--checkpoint: {args.checkpoint} is not a folder")
     if args.record is not None and args.record.exists() and not args.force:
