@@ -99,6 +99,46 @@ def test_valid_target_is_reached(driver: tuple[DriverCore, list[MotionStatus]]) 
     np.testing.assert_allclose(core.robot.read_state().tcp_pose[:3], tgt.pose[:3], atol=1e-3)
 
 
+def test_the_loop_streams_the_checked_path_and_solves_no_ik(
+    driver: tuple[DriverCore, list[MotionStatus]],
+) -> None:
+    """The setpoints are the joint path the safety check solved at submit (exactly, sample for sample);
+    the servo loop thread never calls the IK."""
+    core, statuses = driver
+    solver_threads: list[str] = []
+    sent: list[np.ndarray] = []
+    solve, servo = core.kin.solve, core.robot.servo_joints
+
+    def counting_solve(pose: np.ndarray, q_near: np.ndarray) -> np.ndarray:
+        solver_threads.append(threading.current_thread().name)
+        return solve(pose, q_near)
+
+    def recording_servo(q: np.ndarray) -> None:
+        sent.append(np.array(q))
+        servo(q)
+
+    core.kin.solve = counting_solve  # type: ignore[method-assign]
+    core.robot.servo_joints = recording_servo  # type: ignore[method-assign]
+    try:
+        assert core.submit(_target(core, (0.03, 0.02, -0.03))).state == "accepted"
+        n_submit = len(solver_threads)
+        path = None
+        while path is None and not any(s.state == "arrived" for s in statuses):
+            path = core.active_path
+        assert core.wait_idle(10.0)
+    finally:
+        core.kin.solve = solve  # type: ignore[method-assign]
+        core.robot.servo_joints = servo  # type: ignore[method-assign]
+    assert path is not None and n_submit == len(path.times) > 10
+    assert len(solver_threads) == n_submit, "the servo loop solved IK"
+    assert "servo-loop" not in solver_threads
+    # every path sample was sent, in order, and nothing else moved the arm
+    moving = [q for q in sent if not np.array_equal(q, path.q_start)]
+    first = next(i for i, q in enumerate(moving) if np.array_equal(q, path.qs[0]))
+    np.testing.assert_array_equal(np.array(moving[first : first + len(path.qs)]), path.qs)
+    assert all(np.array_equal(q, path.goal) for q in moving[first + len(path.qs) :])
+
+
 @pytest.mark.parametrize(
     ("offset", "kwargs", "reason"),
     [

@@ -85,7 +85,7 @@ class ArmStatus:
 
     Attributes:
         state: the state.
-        kind: for ``FAULT``: one of :data:`FAULT_KINDS`; for ``HOLDING``: what holds (``watchdog``, ``ik``,
+        kind: for ``FAULT``: one of :data:`FAULT_KINDS`; for ``HOLDING``: what holds (``watchdog``,
             ``gripper``); else ``""``.
         cause: human-readable cause of the last transition.
         since: ``time.monotonic()`` of the transition, s.

@@ -208,6 +208,14 @@ class DriverCore:
         """The servo loop thread runs."""
         return self._thread is not None and self._thread.is_alive()
 
+    @property
+    def active_path(self) -> JointPath | None:
+        """The joint path the loop streams now (``times (n,)`` s from the motion's start, ``qs (n, dof)``
+        rad; after a watchdog stop, the braking path), or None without a straight-line motion."""
+        with self._lock:
+            motion = self._active
+        return None if motion is None else motion.path
+
     def heartbeat(self, role: str) -> None:
         """A validated heartbeat of ``role`` arrived."""
         self.watchdog.beat(role)

@@ -9,7 +9,7 @@ Every episode ends with an outcome class (:attr:`EpisodeResult.outcome`): ``succ
 
 - ``fault:<arm fault>`` (``tracking``, ``protective_stop``, ``program_ended``, ``link_lost``, ``estop``,
   ``emergency_stop``, ``driver_error``): the driver reports the arm in ``FAULT``;
-- ``fault:watchdog``, ``fault:ik``, ``fault:gripper``: the arm holds (``HOLDING``);
+- ``fault:watchdog``, ``fault:gripper``: the arm holds (``HOLDING``);
 - ``fault:policy_timeout``, ``fault:policy_dead``, ``fault:stall``, ``fault:no_frames``,
   ``fault:policy_error``: no keypose came (slow policy, dead or frozen policy node, this process stalled,
   stale camera frames);
