@@ -72,12 +72,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="with --out: a rollout GIF per episode, per failed episode (default) or none",
     )
     options.add_force(parser, "an existing --report folder")
-    parser.add_argument(
-        "--recovery",
-        action="store_true",
-        help="follow the task's recovery rules (meta_labels.toml: back to an earlier stage on what the robot "
-        "measures, e.g. an empty gripper after grasp)",
-    )
+    options.add_recovery(parser)
     parser.add_argument(
         "--realtime",
         action="store_true",

@@ -84,6 +84,16 @@ def denoise_steps_problem(value: int) -> str | None:
     return None if value >= 0 else f"--denoise-steps: expected >= 0 (0: the checkpoint's), got {value}"
 
 
+def add_recovery(parser: argparse.ArgumentParser) -> None:
+    """``--recovery``: follow the task's recovery rules (off by default)."""
+    parser.add_argument(
+        "--recovery",
+        action="store_true",
+        help="follow the task's recovery rules (meta_labels.toml: back to an earlier stage on what the robot "
+        "measures, e.g. an empty gripper after grasp)",
+    )
+
+
 def add_seed(parser: argparse.ArgumentParser, default: int, what: str) -> None:
     """``--seed`` with its default and what it seeds."""
     parser.add_argument("--seed", type=int, default=default, help=f"{what} (default {default})")

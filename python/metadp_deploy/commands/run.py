@@ -71,12 +71,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="twin: pace it by the wall clock (default: lock-step, the same seed gives the same episode)",
     )
-    parser.add_argument(
-        "--recovery",
-        action="store_true",
-        help="follow the task's recovery rules (meta_labels.toml: back to an earlier stage on what the robot "
-        "measures, e.g. an empty gripper after grasp)",
-    )
+    options.add_recovery(parser)
     parser.add_argument(
         "--backend",
         choices=("emulator", "direct"),
