@@ -53,3 +53,34 @@ def realsense_stand_in(monkeypatch: pytest.MonkeyPatch) -> Iterator[object]:
     """Make ``import pyrealsense2`` give the stand-in of ``tests/stand_ins/pyrealsense2`` (a simulated
     RealSense that speaks pyrealsense2's API; see that folder's README). Returns the stand-in module."""
     yield from _stand_in(monkeypatch, "pyrealsense2")
+
+
+@pytest.fixture
+def front_camera(realsense_stand_in: object) -> Iterator[object]:
+    """A connected 640×480 RealSense camera ``front`` (the real adapter on the pyrealsense2 stand-in),
+    calibrated eye-to-hand 0.9 m in front of the base: the camera source of node-wiring tests."""
+    from metadp_deploy.calibration.board import BoardSpec
+    from metadp_deploy.calibration.result import CameraCalibration, Intrinsics
+    from metadp_deploy.cameras.realsense import RealSenseCamera
+
+    T = np.eye(4)
+    T[:3, 3] = [0.9, -0.1, 0.7]
+    K = np.array([[605.0, 0.0, 320.5], [0.0, 604.0, 240.2], [0.0, 0.0, 1.0]])
+    calibration = CameraCalibration(
+        camera="front",
+        robot="ur3",
+        mode="eye-to-hand",
+        T_camera=T,
+        T_target=np.eye(4),
+        intrinsics=Intrinsics(K=K, dist=np.zeros(5), width=640, height=480),
+        method="PARK",
+        date="2026-12-18T00:00:00+00:00",
+        id="front-20261218T000000Z",
+        board=BoardSpec(),
+    )
+    camera = RealSenseCamera("front", calibration=calibration, fps=15)
+    camera.connect()
+    try:
+        yield camera
+    finally:
+        camera.close()

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import re
+import time
 from pathlib import Path
+from typing import Any
 
-import numpy as np
 import pytest
 
 from metadp_deploy import cli
@@ -21,7 +22,6 @@ from metadp_deploy.runtime.deployment import (
 )
 from metadp_deploy.runtime.episode import EpisodeConfig
 from metadp_deploy.runtime.hardware import ControllerRunConfig
-from metadp_deploy.runtime.messages import CameraFrame
 
 PACKAGE = Path(__file__).resolve().parents[2] / "python" / "metadp_deploy"
 
@@ -56,37 +56,28 @@ def test_deployment_config_names_the_bad_field() -> None:
         DeploymentConfig(heartbeat_period=5.0)
 
 
-class _Source:
-    name = "front"
-
-    def capture(self) -> CameraFrame:
-        return CameraFrame(
-            camera="front",
-            rgb=np.zeros((4, 4, 3), np.uint8),
-            depth=np.zeros((4, 4), np.uint16),
-            depth_scale=0.001,
-            K=np.eye(3),
-            T_world_cam=np.eye(4),
-            t_capture=0.0,
-        )
-
-
-def test_build_nodes_refuses_a_role_without_its_device_and_a_device_without_its_role() -> None:
+def test_build_nodes_refuses_a_role_without_its_device_and_a_device_without_its_role(
+    front_camera: Any,
+) -> None:
     with pytest.raises(ValueError, match="the driver node needs a robot"):
         build_nodes(DeploymentConfig(roles=("driver",)), NodeDevices())
     with pytest.raises(ValueError, match="the policy node needs a predictor"):
         build_nodes(DeploymentConfig(roles=("policy",)), NodeDevices())
     with pytest.raises(ValueError, match="camera is not run here"):
-        build_nodes(DeploymentConfig(roles=("controller",)), NodeDevices(sources=[_Source()]))
+        build_nodes(DeploymentConfig(roles=("controller",)), NodeDevices(sources=[front_camera]))
 
 
-def test_build_nodes_starts_one_role_on_a_private_loopback_session() -> None:
+def test_build_nodes_starts_one_role_on_a_private_loopback_session(front_camera: Any) -> None:
     nodes = build_nodes(
-        DeploymentConfig(roles=("camera",), camera_rate=5.0), NodeDevices(sources=[_Source()])
+        DeploymentConfig(roles=("camera",), camera_rate=5.0), NodeDevices(sources=[front_camera])
     )
     try:
         assert nodes.camera is not None and nodes.driver is None and nodes.controller is None
         assert [n.role for n in nodes.nodes()] == ["camera"]
+        deadline = time.monotonic() + 10.0
+        while nodes.camera.frames_sent < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert nodes.camera.frames_sent >= 2 and nodes.camera.capture_errors == 0
     finally:
         nodes.close()
 

@@ -19,7 +19,6 @@ import pytest
 from metadp_deploy.runtime.deployment import DeploymentConfig, NodeDevices, build_nodes
 from metadp_deploy.runtime.embedded import TwinRunConfig, started_twin
 from metadp_deploy.runtime.messages import (
-    CameraFrame,
     EStop,
     Heartbeat,
     MotionTarget,
@@ -84,23 +83,8 @@ def test_a_process_joining_the_run_ports_cannot_move_the_arm() -> None:
         assert st.state == "arrived", st
 
 
-class _Source:
-    name = "front"
-
-    def capture(self) -> CameraFrame:
-        return CameraFrame(
-            camera="front",
-            rgb=np.zeros((4, 4, 3), np.uint8),
-            depth=np.zeros((4, 4), np.uint16),
-            depth_scale=0.001,
-            K=np.eye(3),
-            T_world_cam=np.eye(4),
-            t_capture=time.time(),
-        )
-
-
 @pytest.fixture
-def rig() -> Any:
+def rig(front_camera: Any) -> Any:
     from metadp_deploy.runtime.driver import DriverConfig
     from metadp_deploy.runtime.safety import SafetyConfig
     from metadp_deploy.sim.robots import SimUR3
@@ -117,7 +101,7 @@ def rig() -> Any:
             estop_senders=("controller", "camera", "operator"),
             auth=auth,
         ),
-        NodeDevices(robot=robot, sources=[_Source()]),
+        NodeDevices(robot=robot, sources=[front_camera]),
     )
     try:
         deadline = time.monotonic() + 10
