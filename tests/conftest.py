@@ -55,30 +55,51 @@ def realsense_stand_in(monkeypatch: pytest.MonkeyPatch) -> Iterator[object]:
     yield from _stand_in(monkeypatch, "pyrealsense2")
 
 
-@pytest.fixture
-def front_camera(realsense_stand_in: object) -> Iterator[object]:
-    """A connected 640×480 RealSense camera ``front`` (the real adapter on the pyrealsense2 stand-in),
-    calibrated eye-to-hand 0.9 m in front of the base: the camera source of node-wiring tests."""
+def _camera_calibration(
+    *,
+    width: int = 640,
+    height: int = 480,
+    robot: str = "ur3",
+    mode: str = "eye-to-hand",
+    position: tuple[float, float, float] = (0.9, -0.1, 0.7),
+) -> object:
+    """A hand-eye calibration of camera ``front`` (``width`` × ``height``, pinhole K, ``mode``; for
+    eye-to-hand the camera at ``position`` in the base frame)."""
     from metadp_deploy.calibration.board import BoardSpec
     from metadp_deploy.calibration.result import CameraCalibration, Intrinsics
-    from metadp_deploy.cameras.realsense import RealSenseCamera
 
+    f = 0.94 * width
+    K = np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
     T = np.eye(4)
-    T[:3, 3] = [0.9, -0.1, 0.7]
-    K = np.array([[605.0, 0.0, 320.5], [0.0, 604.0, 240.2], [0.0, 0.0, 1.0]])
-    calibration = CameraCalibration(
+    T[:3, 3] = position
+    return CameraCalibration(
         camera="front",
-        robot="ur3",
-        mode="eye-to-hand",
+        robot=robot,
+        mode=mode,  # type: ignore[arg-type]
         T_camera=T,
         T_target=np.eye(4),
-        intrinsics=Intrinsics(K=K, dist=np.zeros(5), width=640, height=480),
+        intrinsics=Intrinsics(K=K, dist=np.zeros(5), width=width, height=height),
         method="PARK",
         date="2026-12-18T00:00:00+00:00",
         id="front-20261218T000000Z",
         board=BoardSpec(),
     )
-    camera = RealSenseCamera("front", calibration=calibration, fps=15)
+
+
+@pytest.fixture
+def make_calibration() -> object:
+    """The factory of test calibrations of camera ``front``: ``make_calibration(width=, height=, robot=,
+    mode=, position=)`` (640×480 UR3 eye-to-hand by default)."""
+    return _camera_calibration
+
+
+@pytest.fixture
+def front_camera(realsense_stand_in: object) -> Iterator[object]:
+    """A connected 640×480 RealSense camera ``front`` (the real adapter on the pyrealsense2 stand-in),
+    calibrated eye-to-hand 0.9 m in front of the base: the camera source of node-wiring tests."""
+    from metadp_deploy.cameras.realsense import RealSenseCamera
+
+    camera = RealSenseCamera("front", calibration=_camera_calibration(), fps=15)  # type: ignore[arg-type]
     camera.connect()
     try:
         yield camera

@@ -9,33 +9,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from metadp_deploy.calibration.board import BoardSpec
-from metadp_deploy.calibration.result import CameraCalibration, Intrinsics, save_calibration
+from metadp_deploy.calibration.result import save_calibration
 from metadp_deploy.cameras import CameraError, to_message
 from metadp_deploy.cameras.realsense import RealSenseCamera
 
 
-def _calibration(width: int = 1280, height: int = 720, mode: Any = "eye-to-hand") -> CameraCalibration:
-    K = np.array([[905.0, 0, 641.2], [0, 904.0, 359.1], [0, 0, 1]])
-    T = np.eye(4)
-    T[:3, 3] = [0.9, -0.1, 0.7]
-    return CameraCalibration(
-        camera="front",
-        robot="ur3",
-        mode=mode,
-        T_camera=T,
-        T_target=np.eye(4),
-        intrinsics=Intrinsics(K=K, dist=np.zeros(5), width=width, height=height),
-        method="PARK",
-        date="2026-12-18T00:00:00+00:00",
-        id="front-20261218T000000Z",
-        board=BoardSpec(),
-    )
-
-
-def test_calibrated_stream_size_K_pose_and_aligned_depth(realsense_stand_in: Any) -> None:
+def test_calibrated_stream_size_K_pose_and_aligned_depth(
+    realsense_stand_in: Any, make_calibration: Any
+) -> None:
     rs = realsense_stand_in
-    cal = _calibration()
+    cal = make_calibration(width=1280, height=720)
     cam = RealSenseCamera("front", calibration=cal, fps=15)
     cam.connect()
     try:
@@ -103,11 +86,11 @@ def test_colour_only_stream_and_device_intrinsics(realsense_stand_in: Any) -> No
         to_message(f)
 
 
-def test_errors_name_the_camera(realsense_stand_in: Any) -> None:
+def test_errors_name_the_camera(realsense_stand_in: Any, make_calibration: Any) -> None:
     with pytest.raises(ValueError, match="does not match the calibration's 1280x720"):
-        RealSenseCamera("front", calibration=_calibration(), width=640, height=480)
+        RealSenseCamera("front", calibration=make_calibration(width=1280, height=720), width=640, height=480)
     with pytest.raises(ValueError, match="calibration is of camera 'front'"):
-        RealSenseCamera("side", calibration=_calibration())
+        RealSenseCamera("side", calibration=make_calibration(width=1280, height=720))
     with pytest.raises(ValueError, match="fps must be a positive integer"):
         RealSenseCamera("front", fps=0)
     cam = RealSenseCamera("front", width=1920, height=1080)
@@ -119,8 +102,8 @@ def test_errors_name_the_camera(realsense_stand_in: Any) -> None:
         RealSenseCamera("front", serial="999").connect()
 
 
-def test_eye_in_hand_pose_needs_the_hand(realsense_stand_in: Any) -> None:
-    cal = _calibration(mode="eye-in-hand")
+def test_eye_in_hand_pose_needs_the_hand(realsense_stand_in: Any, make_calibration: Any) -> None:
+    cal = make_calibration(width=1280, height=720, mode="eye-in-hand")
     cam = RealSenseCamera("front", calibration=cal)
     assert cam.T_world_cam() is None
     hand = np.eye(4)
@@ -130,12 +113,14 @@ def test_eye_in_hand_pose_needs_the_hand(realsense_stand_in: Any) -> None:
     np.testing.assert_allclose(pose, hand @ cal.T_camera)
 
 
-def test_runtime_cameras_from_calibration_files(realsense_stand_in: Any, tmp_path: Path) -> None:
+def test_runtime_cameras_from_calibration_files(
+    realsense_stand_in: Any, tmp_path: Path, make_calibration: Any
+) -> None:
     """``run``/``node --role camera``: NAME=SERIAL specs + a calibration folder → connected cameras at the
     calibration's resolution; bad specs are refused by name."""
     from metadp_deploy.runtime.hardware import CameraSpec, camera_specs, realsense_cameras
 
-    save_calibration(tmp_path / "front.yaml", _calibration())
+    save_calibration(tmp_path / "front.yaml", make_calibration(width=1280, height=720))
     serial = realsense_stand_in.DEVICES[0].serial
     cams = realsense_cameras(camera_specs([f"front={serial}"], tmp_path))
     try:

@@ -78,14 +78,18 @@ def test_calibrate_panda_gets_past_robot_creation(
 
 
 def test_capture_panda_gets_past_robot_creation(
-    franky_stand_in: Any, caplog: pytest.LogCaptureFixture, capsys: pytest.CaptureFixture[str], tmp_path: Path
+    franky_stand_in: Any,
+    caplog: pytest.LogCaptureFixture,
+    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+    make_calibration: Any,
 ) -> None:
     """``capture --robot panda`` connects the arm and the camera (the pyrealsense2 stand-in) and reaches the
     operator's first prompt (no terminal here: the run ends with an error before anything is recorded)."""
     from metadp_deploy.calibration.result import save_calibration
 
     cal_file = tmp_path / "front.yaml"
-    save_calibration(cal_file, _a_calibration())
+    save_calibration(cal_file, make_calibration(robot="panda", position=(1.0, 0.0, 0.8)))
     args = ["capture", "--robot", "panda", "--host", "127.0.0.2", "--task", "square-peg", "--episodes", "1"]
     with caplog.at_level(logging.INFO):
         code = cli.main([*args, "--calibration", str(cal_file), "--out", str(tmp_path / "demos")])
@@ -93,24 +97,3 @@ def test_capture_panda_gets_past_robot_creation(
     assert "FrankaPanda(127.0.0.2): connected" in caplog.text
     assert "camera front: RealSense (first device) streaming 640x480@30 + aligned depth" in caplog.text
     assert "=== episode 0 of 'square-peg'" in capsys.readouterr().out
-
-
-def _a_calibration() -> Any:
-    from metadp_deploy.calibration.board import BoardSpec
-    from metadp_deploy.calibration.result import CameraCalibration, Intrinsics
-
-    K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
-    T = np.eye(4)
-    T[:3, 3] = [1.0, 0.0, 0.8]
-    return CameraCalibration(
-        camera="front",
-        robot="panda",
-        mode="eye-to-hand",
-        T_camera=T,
-        T_target=np.eye(4),
-        intrinsics=Intrinsics(K=K, dist=np.zeros(5), width=640, height=480),
-        method="PARK",
-        date="2026-12-18T00:00:00+00:00",
-        id="front-20261218T000000Z",
-        board=BoardSpec(),
-    )
