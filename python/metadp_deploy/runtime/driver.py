@@ -51,13 +51,7 @@ from metadp_deploy.robots.base import (
 )
 from metadp_deploy.runtime.arm_state import ArmState, ArmStateMachine, ArmStatus
 from metadp_deploy.runtime.messages import MotionStatus, MotionTarget
-from metadp_deploy.runtime.safety import (
-    EStopLatch,
-    SafetyConfig,
-    TargetRefused,
-    Watchdog,
-    check_target,
-)
+from metadp_deploy.runtime.safety import EStopLatch, SafetyConfig, TargetRefused, Watchdog, check_target
 
 logger = logging.getLogger(__name__)
 
