@@ -334,7 +334,8 @@ class UR3(Robot):
 
     # ---- lifecycle ------------------------------------------------------------------------------------
     def connect(self) -> None:
-        """Connect every interface, wait for the first state frame and (by default) start the control program.
+        """Connect every interface, wait for the first state frame, read the controller's calibrated DH table
+        (:attr:`calibrated_dh`) and (by default) start the control program.
 
         Raises:
             DeviceAlreadyConnectedError: already connected.
