@@ -112,3 +112,29 @@ def test_splitter_handles_split_and_merged_reads() -> None:
 def test_splitter_rejects_impossible_sizes() -> None:
     with pytest.raises(PrimaryProtocolError, match="impossible message size"):
         MessageSplitter().feed(struct.pack(">iB", 2, 16))
+
+
+def kinematics_info(theta: list[float], a: list[float], d: list[float], alpha: list[float]) -> bytes:
+    """Sub-package 5 as URCL's ``kinematics_info.cpp`` reads it: checksums, theta, a, d, alpha, status."""
+    return sub(
+        5, struct.pack(">6I", *range(6)) + struct.pack(">24d", *theta, *a, *d, *alpha) + struct.pack(">I", 1)
+    )
+
+
+def test_kinematics_info_is_the_calibrated_dh_table() -> None:
+    from metadp_deploy.motion.ik import UR3_DH
+
+    cal = UR3_DH.perturbed(d=0.001, a=-0.002, alpha=0.003, theta=[0.001, -0.002, 0.0, 0.0, 0.004, 0.0])
+    body = robot_mode(46) + kinematics_info(list(cal.theta), list(cal.a), list(cal.d), list(cal.alpha))
+    msg = parse_message(message(16, body))
+    assert isinstance(msg, PrimaryState) and msg.kinematics is not None
+    assert msg.kinematics.calibration_status == 1 and msg.kinematics.checksum == (0, 1, 2, 3, 4, 5)
+    assert msg.kinematics.dh_parameters() == cal
+
+
+def test_a_non_finite_kinematics_table_is_refused() -> None:
+    nan = [float("nan")] + [0.0] * 5
+    msg = parse_message(message(16, kinematics_info(nan, [0.0] * 6, [0.1] * 6, [0.0] * 6)))
+    assert isinstance(msg, PrimaryState) and msg.kinematics is not None
+    with pytest.raises(PrimaryProtocolError, match="kinematics info: DH theta"):
+        msg.kinematics.dh_parameters()
