@@ -269,10 +269,38 @@ class DHParameters:
 
     def forward(self, q: F64) -> F64:
         """``(4, 4)`` flange pose ``T_base_flange`` (metres) for joints ``q`` ``(6,)`` rad."""
-        t = np.eye(4)
+        # The chain in plain floats (six small products are cheaper than six numpy matrix products).
+        r00, r01, r02, px = 1.0, 0.0, 0.0, 0.0
+        r10, r11, r12, py = 0.0, 1.0, 0.0, 0.0
+        r20, r21, r22, pz = 0.0, 0.0, 1.0, 0.0
         for i in range(6):
-            t = t @ _dh_row(self.d[i], self.a[i], self.alpha[i], float(q[i]) + self.theta[i])
-        return t
+            th = float(q[i]) + self.theta[i]
+            ct, st = math.cos(th), math.sin(th)
+            ca, sa = math.cos(self.alpha[i]), math.sin(self.alpha[i])
+            a, d = self.a[i], self.d[i]
+            # row i: [[ct, -st ca, st sa, a ct], [st, ct ca, -ct sa, a st], [0, sa, ca, d]]
+            b00, b01, b02, b03 = ct, -st * ca, st * sa, a * ct
+            b10, b11, b12, b13 = st, ct * ca, -ct * sa, a * st
+            b21, b22 = sa, ca
+            r00, r01, r02, px = (
+                r00 * b00 + r01 * b10,
+                r00 * b01 + r01 * b11 + r02 * b21,
+                r00 * b02 + r01 * b12 + r02 * b22,
+                r00 * b03 + r01 * b13 + r02 * d + px,
+            )
+            r10, r11, r12, py = (
+                r10 * b00 + r11 * b10,
+                r10 * b01 + r11 * b11 + r12 * b21,
+                r10 * b02 + r11 * b12 + r12 * b22,
+                r10 * b03 + r11 * b13 + r12 * d + py,
+            )
+            r20, r21, r22, pz = (
+                r20 * b00 + r21 * b10,
+                r20 * b01 + r21 * b11 + r22 * b21,
+                r20 * b02 + r21 * b12 + r22 * b22,
+                r20 * b03 + r21 * b13 + r22 * d + pz,
+            )
+        return np.array([[r00, r01, r02, px], [r10, r11, r12, py], [r20, r21, r22, pz], [0.0, 0.0, 0.0, 1.0]])
 
     def jacobian(self, q: F64) -> F64:
         """``(6, 6)`` geometric Jacobian of the flange in the base frame (linear rows first)."""
