@@ -134,7 +134,22 @@ def _export(rev: str, dest: Path) -> Path:
     return dest / "python"
 
 
-def _run(src: Path, moves: int) -> dict[str, Any]:
+def _run(src: Path, moves: int, attempts: int = 3) -> dict[str, Any]:
+    """One worker on the package at ``src`` against a fresh emulator; a run that a stall of the loaded host
+    ended (the control program's 200 ms read timeout) is run again, up to ``attempts`` times in all."""
+    errors: list[str] = []
+    for _ in range(attempts):
+        try:
+            result = _run_once(src, moves)
+        except RuntimeError as exc:
+            errors.append(str(exc).splitlines()[-1])
+            continue
+        result["failed_attempts"] = errors
+        return result
+    raise RuntimeError(f"worker on {src} failed {attempts} times: {errors}")
+
+
+def _run_once(src: Path, moves: int) -> dict[str, Any]:
     """One worker on the package at ``src``, against a fresh emulator process (this tree's)."""
     emu_cmd = [sys.executable, "-m", "metadp_deploy.cli", "-q", "emulate", "ur3", "--json", "--ports", "free"]
     emu_cmd += ["--plant", "kinematic"]
@@ -196,17 +211,18 @@ def main() -> None:
         return float(np.median([r[key] for r in rows[name]]))
 
     print(f"load average {load_before[0]:.2f} before, {load_after[0]:.2f} after ({result['uptime']})\n")
-    print("| driver cycle compute during motions | p50 µs | p99 µs | max µs | mean µs | cycles |")
-    print("|---|---|---|---|---|---|")
+    print("| driver cycle compute during motions | p50 µs | p99 µs | max µs | mean µs | cycles | reruns |")
+    print("|---|---|---|---|---|---|---|")
     labels = (("baseline", f"IK every cycle ({args.baseline})"), ("tree", "precomputed path (this tree)"))
     for name, label in labels:
         cycles = sum(r["cycles"] for r in rows[name])
+        retried = sum(len(r["failed_attempts"]) for r in rows[name])
         print(
             f"| {label} | {med(name, 'p50_us'):.0f} | {med(name, 'p99_us'):.0f} | "
-            f"{med(name, 'max_us'):.0f} | {med(name, 'mean_us'):.0f} | {cycles} |"
+            f"{med(name, 'max_us'):.0f} | {med(name, 'mean_us'):.0f} | {cycles} | {retried} |"
         )
     ratio = med("baseline", "p50_us") / med("tree", "p50_us")
-    print(f"| ratio baseline / tree (p50) | {ratio:.1f}× | | | | |")
+    print(f"| ratio baseline / tree (p50) | {ratio:.1f}× | | | | | |")
     print(
         f"\nper call: kin.solve {calls['solve_us']:.0f} µs, JointPath.at {calls['path_at_us']:.1f} µs; "
         f"joint_path of a {calls['samples']}-sample motion {calls['plan_ms']:.1f} ms (once, at submit)"
