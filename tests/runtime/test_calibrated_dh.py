@@ -115,3 +115,25 @@ def test_nominal_dh_misses_the_commanded_pose_on_a_calibrated_arm(arm: tuple[URE
     nominal = URKinematics("ur3", lower=lo, upper=hi).with_tcp_from_state(state.q, state.tcp_pose)
     err_p, _ = _move(emu, robot, nominal)
     assert err_p > 5e-4, f"nominal kinematics came within {err_p * 1e3:.3f} mm"
+
+
+@pytest.mark.sim
+def test_the_twin_emulator_publishes_and_moves_with_its_perturbed_table() -> None:
+    """Behind the emulator the PyBullet twin is built from the perturbed table too: the client reads that
+    table and the reported TCP pose is the true arm's."""
+    cfg = EmulatorConfig(ports=EmulatorPorts.free(), plant="twin", dh=PERTURBED)
+    with UREmulator(cfg) as emu:
+        robot = UR3(emu.client_config(gripper=False, stale_periods=60.0, read_timeout_ms=200))
+        robot.connect()
+        try:
+            assert robot.calibrated_dh == PERTURBED
+            state = robot.read_state()
+            true_tcp = emu.plant.fk(state.q)
+            np.testing.assert_allclose(state.tcp_pose[:3], true_tcp[:3, 3], atol=2e-4)
+            nominal = URKinematics("ur3", T_flange_tcp=np.linalg.inv(UR3_DH.forward(state.q)) @ true_tcp)
+            # the nominal model with the same tool puts the TCP elsewhere: the twin is not the nominal arm
+            assert (
+                np.linalg.norm(nominal.forward(state.q + 0.3)[:3] - emu.plant.fk(state.q + 0.3)[:3, 3]) > 1e-3
+            )
+        finally:
+            robot.disconnect()
