@@ -20,6 +20,7 @@ __all__ = [
     "fps_kernel",
     "get_num_threads",
     "merge_frames",
+    "preprocess_frames",
     "set_buffer_reuse",
     "set_max_kernel",
     "set_num_threads",
@@ -62,6 +63,24 @@ def merge_frames(
     bbox: _Box = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.int64], NDArray[np.int32]]:
     """(N, 3) points of all frames, (N,) pixel indices, (N,) frame indices; frame order, then pixel order."""
+
+def preprocess_frames(
+    names: list[str],
+    rgbs: list[NDArray[np.uint8]],
+    depths: list[NDArray[np.uint16] | NDArray[np.float32] | None],
+    points: list[NDArray[np.float32] | None],
+    ks: list[NDArray[np.float64]],
+    ts: list[NDArray[np.float64]],
+    depth_scales: list[float],
+    height: int,
+    width: int,
+    fit: str,
+    min_depth: float,
+    max_depth: float,
+    workspace: _Box = None,
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Camera frames → ((N, 3, H, W) RGB in [0, 1], (N, 3, H, W) world XYZ, or XYZ in [-1, 1] with a
+    ``workspace``; NaN where the depth is invalid). ``fit`` is ``"crop"`` or ``"resize"``."""
 
 def crop_box(
     points: NDArray[np.float32], lo: NDArray[np.float32], hi: NDArray[np.float32]

@@ -133,46 +133,60 @@ impl<'a> DepthFrame<'a> {
 }
 
 /// Per-frame cached rays.
-struct Rays {
+pub(crate) struct Rays {
     /// Column terms `R[:,0]·(u−cx)/fx`, one array per world axis, length `width`.
-    ax: Vec<f32>,
-    ay: Vec<f32>,
-    az: Vec<f32>,
+    pub(crate) ax: Vec<f32>,
+    pub(crate) ay: Vec<f32>,
+    pub(crate) az: Vec<f32>,
     /// Row terms, length `height`.
-    bx: Vec<f32>,
-    by: Vec<f32>,
-    bz: Vec<f32>,
-    t: [f32; 3],
+    pub(crate) bx: Vec<f32>,
+    pub(crate) by: Vec<f32>,
+    pub(crate) bz: Vec<f32>,
+    pub(crate) t: [f32; 3],
 }
 
 impl Rays {
     fn new(f: &DepthFrame<'_>) -> Self {
-        let k = f.intrinsics;
-        let r = f.pose.r;
+        Rays::at(
+            &f.intrinsics,
+            &f.pose,
+            (0..f.width).map(|u| u as f64),
+            (0..f.height).map(|v| v as f64),
+        )
+    }
+
+    /// Rays of the pixel columns `us` and rows `vs` (pixel coordinates under `k`).
+    pub(crate) fn at(
+        k: &Intrinsics,
+        pose: &Pose,
+        us: impl ExactSizeIterator<Item = f64>,
+        vs: impl ExactSizeIterator<Item = f64>,
+    ) -> Self {
+        let r = pose.r;
         let (mut ax, mut ay, mut az) = (
-            Vec::with_capacity(f.width),
-            Vec::with_capacity(f.width),
-            Vec::with_capacity(f.width),
+            Vec::with_capacity(us.len()),
+            Vec::with_capacity(us.len()),
+            Vec::with_capacity(us.len()),
         );
-        for u in 0..f.width {
-            let xn = (u as f64 - k.cx) / k.fx;
+        for u in us {
+            let xn = (u - k.cx) / k.fx;
             ax.push((r[0][0] * xn) as f32);
             ay.push((r[1][0] * xn) as f32);
             az.push((r[2][0] * xn) as f32);
         }
         let (mut bx, mut by, mut bz) = (
-            Vec::with_capacity(f.height),
-            Vec::with_capacity(f.height),
-            Vec::with_capacity(f.height),
+            Vec::with_capacity(vs.len()),
+            Vec::with_capacity(vs.len()),
+            Vec::with_capacity(vs.len()),
         );
-        for v in 0..f.height {
-            let yn = (v as f64 - k.cy) / k.fy;
+        for v in vs {
+            let yn = (v - k.cy) / k.fy;
             let sk = -k.skew * yn / k.fx;
             bx.push((r[0][1] * yn + r[0][2] + r[0][0] * sk) as f32);
             by.push((r[1][1] * yn + r[1][2] + r[1][0] * sk) as f32);
             bz.push((r[2][1] * yn + r[2][2] + r[2][0] * sk) as f32);
         }
-        let t = [f.pose.t[0] as f32, f.pose.t[1] as f32, f.pose.t[2] as f32];
+        let t = [pose.t[0] as f32, pose.t[1] as f32, pose.t[2] as f32];
         Rays {
             ax,
             ay,
@@ -185,6 +199,28 @@ impl Rays {
     }
 }
 
+/// Metres of a `u16` sample (`di · scale`), NaN for no reading (0) or outside `[lo, hi]`.
+#[inline(always)]
+pub(crate) fn metres_u16(di: u16, scale: f32, lo: f32, hi: f32) -> f32 {
+    let m = f32::from(di) * scale;
+    if di != 0 && m >= lo && m <= hi {
+        m
+    } else {
+        f32::NAN
+    }
+}
+
+/// A `f32` sample in metres, NaN for no reading (NaN or ≤ 0) or outside `[lo, hi]`.
+#[inline(always)]
+pub(crate) fn metres_f32(m: f32, lo: f32, hi: f32) -> f32 {
+    // NaN compares false, so NaN depth is rejected here as well.
+    if m > 0.0 && m >= lo && m <= hi {
+        m
+    } else {
+        f32::NAN
+    }
+}
+
 /// Metres for one row of depth samples (NaN where there is no reading or outside the range).
 #[inline(always)]
 fn row_depth(frame: &DepthFrame<'_>, v: usize, filter: &Filter, z: &mut [f32]) {
@@ -194,22 +230,12 @@ fn row_depth(frame: &DepthFrame<'_>, v: usize, filter: &Filter, z: &mut [f32]) {
         DepthImage::U16(d) => {
             let scale = frame.depth_scale as f32;
             for (zo, &di) in z.iter_mut().zip(&d[v * w..(v + 1) * w]) {
-                let m = f32::from(di) * scale;
-                *zo = if di != 0 && m >= lo && m <= hi {
-                    m
-                } else {
-                    f32::NAN
-                };
+                *zo = metres_u16(di, scale, lo, hi);
             }
         }
         DepthImage::F32(d) => {
             for (zo, &m) in z.iter_mut().zip(&d[v * w..(v + 1) * w]) {
-                // NaN compares false, so NaN depth is rejected here as well.
-                *zo = if m > 0.0 && m >= lo && m <= hi {
-                    m
-                } else {
-                    f32::NAN
-                };
+                *zo = metres_f32(m, lo, hi);
             }
         }
     }

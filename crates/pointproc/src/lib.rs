@@ -1,6 +1,7 @@
-//! pointproc: depth → world point maps, workspace cropping, exact fast farthest point sampling,
-//! voxel downsampling. The kernels are pure Rust (`cargo test` needs no Python); the Python binding
-//! lives in `py.rs` behind the `python` feature and is imported as `metadp_deploy._pointproc`.
+//! pointproc: camera frames → model inputs (preprocess), depth → world point maps, workspace cropping,
+//! exact fast farthest point sampling, voxel downsampling. The kernels are pure Rust (`cargo test` needs
+//! no Python); the Python binding lives in `py.rs` behind the `python` feature and is imported as
+//! `metadp_deploy._pointproc`.
 
 pub mod alloc;
 pub mod crop;
@@ -11,6 +12,7 @@ pub mod fps;
 pub mod geometry;
 pub mod isa;
 pub mod pool;
+pub mod preprocess;
 pub mod voxel;
 
 #[cfg(feature = "python")]

@@ -1,8 +1,8 @@
 //! The Python binding (feature `python`): argument conversion, shape checks, GIL release. No kernels here.
 
-use numpy::ndarray::{Array2, Array3};
+use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{
-    IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2,
+    IntoPyArray, PyArray1, PyArray2, PyArray3, PyArray4, PyReadonlyArray1, PyReadonlyArray2,
     PyReadonlyArray3, PyUntypedArrayMethods,
 };
 use pyo3::exceptions::{PyTypeError, PyValueError};
@@ -13,6 +13,7 @@ use crate::error::Error;
 use crate::feature_fps::{self, Lanes, Shape};
 use crate::fps::{self, Method};
 use crate::geometry::{Aabb, Intrinsics, Pose};
+use crate::preprocess::{self, CameraFrame, Fit, Geometry, Preprocess, Workspace};
 use crate::{crop, pool, voxel};
 
 /// The extension's allocator: large freed buffers are kept for the next call (see `alloc.rs`).
@@ -228,6 +229,140 @@ fn merge_frames<'py>(
     ))
 }
 
+type Planes<'py> = Bound<'py, PyArray4<f32>>;
+
+/// One camera of `preprocess_frames`, validated (errors prefixed with the camera's name).
+fn preprocess_camera<'a>(
+    name: &str,
+    rgb: &'a PyReadonlyArray3<'_, u8>,
+    depth: Option<&'a DepthArg<'_>>,
+    points: Option<&'a PyReadonlyArray3<'_, f32>>,
+    k: &PyReadonlyArray2<'_, f64>,
+    t: &PyReadonlyArray2<'_, f64>,
+    scale: f64,
+) -> PyResult<CameraFrame<'a>> {
+    let pre = format!("camera {name:?}: ");
+    let err = |e: Error| value_err(format!("{pre}{e}"));
+    let shape = rgb.shape();
+    if shape[2] != 3 {
+        return Err(value_err(format!(
+            "{pre}rgb: expected shape (H, W, 3), got {shape:?}"
+        )));
+    }
+    let (h, w) = (shape[0], shape[1]);
+    let pixels = contiguous(&format!("{pre}rgb"), rgb)?;
+    let geometry = match (depth, points) {
+        (Some(d), _) => {
+            let intr =
+                Intrinsics::from_matrix(&mat::<9>(&format!("{pre}K"), k, 3)?).map_err(err)?;
+            let pose =
+                Pose::from_matrix(&mat::<16>(&format!("{pre}T_world_cam"), t, 4)?).map_err(err)?;
+            let (img, dshape) = match d {
+                DepthArg::U16(a) => (
+                    DepthImage::U16(contiguous(&format!("{pre}depth"), a)?),
+                    a.shape().to_vec(),
+                ),
+                DepthArg::F32(a) => (
+                    DepthImage::F32(contiguous(&format!("{pre}depth"), a)?),
+                    a.shape().to_vec(),
+                ),
+            };
+            Geometry::Depth(
+                DepthFrame::new(img, dshape[1], dshape[0], intr, pose, scale).map_err(err)?,
+            )
+        }
+        (None, Some(p)) => {
+            if p.shape() != [h, w, 3] {
+                return Err(value_err(format!(
+                    "{pre}points: expected shape ({h}, {w}, 3) to match the RGB image, got {:?}",
+                    p.shape()
+                )));
+            }
+            Geometry::Points(contiguous(&format!("{pre}points"), p)?)
+        }
+        (None, None) => return Err(value_err(format!("{pre}no depth and no world points"))),
+    };
+    CameraFrame::new(pixels, w, h, geometry).map_err(err)
+}
+
+/// Camera frames → the model's inputs: ((N, 3, H, W) RGB in [0, 1], (N, 3, H, W) world XYZ or, with a
+/// workspace, XYZ in [-1, 1]; NaN where the depth is invalid).
+#[pyfunction]
+#[pyo3(signature = (
+    names, rgbs, depths, points, ks, ts, depth_scales, height, width, fit, min_depth, max_depth,
+    workspace=None
+))]
+fn preprocess_frames<'py>(
+    py: Python<'py>,
+    names: Vec<String>,
+    rgbs: Vec<PyReadonlyArray3<'py, u8>>,
+    depths: Vec<Option<DepthArg<'py>>>,
+    points: Vec<Option<PyReadonlyArray3<'py, f32>>>,
+    ks: Vec<PyReadonlyArray2<'py, f64>>,
+    ts: Vec<PyReadonlyArray2<'py, f64>>,
+    depth_scales: Vec<f64>,
+    height: usize,
+    width: usize,
+    fit: &str,
+    min_depth: f64,
+    max_depth: f64,
+    workspace: BoxArg<'py>,
+) -> PyResult<(Planes<'py>, Planes<'py>)> {
+    let n = names.len();
+    let lens = [
+        rgbs.len(),
+        depths.len(),
+        points.len(),
+        ks.len(),
+        ts.len(),
+        depth_scales.len(),
+    ];
+    if n == 0 || lens.iter().any(|&l| l != n) {
+        return Err(value_err(format!(
+            "frames: expected equally many names, RGB images, depths, points, Ks, poses and scales (at \
+             least one), got {n} and {lens:?}"
+        )));
+    }
+    let cams = (0..n)
+        .map(|i| {
+            preprocess_camera(
+                &names[i],
+                &rgbs[i],
+                depths[i].as_ref(),
+                points[i].as_ref(),
+                &ks[i],
+                &ts[i],
+                depth_scales[i],
+            )
+        })
+        .collect::<PyResult<Vec<_>>>()?;
+    let ws = match &workspace {
+        None => None,
+        Some((lo, hi)) => Some(Workspace::new(
+            vec3("workspace lo", lo)?,
+            vec3("workspace hi", hi)?,
+        )?),
+    };
+    let p = Preprocess::new(
+        height,
+        width,
+        Fit::from_name(fit)?,
+        min_depth,
+        max_depth,
+        ws,
+    )?;
+    let (rgb, xyz) = py.detach(|| {
+        let len = n * 3 * height * width;
+        let mut rgb = vec![0.0_f32; len];
+        let mut xyz = vec![0.0_f32; len];
+        preprocess::preprocess(&cams, &p, &mut rgb, &mut xyz).map(|()| (rgb, xyz))
+    })?;
+    let shape = (n, 3, height, width);
+    let rgb = Array4::from_shape_vec(shape, rgb).map_err(|e| value_err(e.to_string()))?;
+    let xyz = Array4::from_shape_vec(shape, xyz).map_err(|e| value_err(e.to_string()))?;
+    Ok((rgb.into_pyarray(py), xyz.into_pyarray(py)))
+}
+
 fn points_slice<'a>(name: &str, p: &'a PyReadonlyArray2<'_, f32>) -> PyResult<&'a [f32]> {
     if p.shape()[1] != 3 {
         return Err(value_err(format!(
@@ -398,6 +533,7 @@ fn _pointproc(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(depth_to_points_organized, m)?)?;
     m.add_function(wrap_pyfunction!(depth_to_points_compact, m)?)?;
     m.add_function(wrap_pyfunction!(merge_frames, m)?)?;
+    m.add_function(wrap_pyfunction!(preprocess_frames, m)?)?;
     m.add_function(wrap_pyfunction!(crop_box, m)?)?;
     m.add_function(wrap_pyfunction!(farthest_point_sampling, m)?)?;
     m.add_function(wrap_pyfunction!(farthest_point_sampling_batched, m)?)?;

@@ -47,7 +47,7 @@ from torch.utils.data import Dataset, Sampler
 from metadp_deploy.data.bounds import WorkspaceBounds, compute_workspace_bounds
 from metadp_deploy.data.labels import LabelError, MetaLabels, load_meta_labels
 from metadp_deploy.data.store import EpisodeReader, EpisodeStore, StoreError
-from metadp_deploy.observation import ObservationConfig, camera_inputs, nearest_index
+from metadp_deploy.observation import CameraImages, ObservationConfig, nearest_index, observation_inputs
 
 __all__ = ["DatasetConfig", "EpisodeChunkSampler", "KeyposeDataset", "collate"]
 
@@ -321,29 +321,18 @@ class KeyposeDataset(Dataset[dict[str, Any]]):
         """``(ncam, 3, S, S)`` RGB in [0, 1] and world XYZ for image frame ``j`` of episode ``e``.
 
         Made by the one preprocessing function the policy is served with too
-        (:func:`metadp_deploy.observation.camera_inputs`).
+        (:func:`metadp_deploy.observation.observation_inputs`, all cameras in one native call).
         """
         reader = self._reader(e)
-        size = self.config.image_size
-        ncam = len(self.camera_names)
-        rgb_out = np.empty((ncam, 3, size, size), np.float32)
-        pcd_out = np.empty((ncam, 3, size, size), np.float32)
-        for c, cam in enumerate(self.camera_names):
+        images = []
+        for cam in self.camera_names:
             info = reader.camera(cam)
             rgb, depth, points = reader.image(cam, j)
-            try:
-                rgb_out[c], pcd_out[c] = camera_inputs(
-                    rgb,
-                    depth,
-                    info.K,
-                    info.pose_at(j),
-                    self.observation,
-                    depth_scale=info.depth_scale,
-                    points=points,
-                    camera=cam,
-                )
-            except ValueError as exc:
-                raise StoreError(f"{self._store}: episode {self._episodes[e].name!r}: {exc}") from exc
+            images.append(CameraImages(rgb, info.K, info.pose_at(j), depth, info.depth_scale, points, cam))
+        try:
+            rgb_out, pcd_out = observation_inputs(images, self.observation)
+        except ValueError as exc:
+            raise StoreError(f"{self._store}: episode {self._episodes[e].name!r}: {exc}") from exc
         return torch.from_numpy(rgb_out), torch.from_numpy(pcd_out)
 
     def _augment(self, rgb: torch.Tensor, pcd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

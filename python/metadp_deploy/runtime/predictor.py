@@ -1,7 +1,7 @@
 """Policy adapters for the policy node: camera frames + request → keypose.
 
 - :class:`MetaDPPredictor`: the MetaDP network. Frames go through the training data's preprocessing
-  (:func:`metadp_deploy.observation.camera_inputs` with the checkpoint's ``observation`` settings: centre
+  (:func:`metadp_deploy.observation.observation_inputs` with the checkpoint's ``observation`` settings: centre
   crop or nearest resize, organized world point maps, depth range) and then to ``MetaDPPolicy.predict``.
 - :class:`ExpertPredictor`: the twin's scripted expert behind the same interface (a reference run for the
   pipeline and the "expert" row of the success table; it needs the twin in the same process).
@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from metadp_deploy.motion.rotations import matrix_to_pose
-from metadp_deploy.observation import ObservationConfig, camera_inputs
+from metadp_deploy.observation import CameraImages, ObservationConfig, observation_inputs
 from metadp_deploy.runtime.messages import CameraFrame, PredictRequest
 
 logger = logging.getLogger(__name__)
@@ -31,22 +31,19 @@ def frames_to_observation(
     frames: dict[str, CameraFrame], camera_names: tuple[str, ...], config: ObservationConfig
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """``(rgb, pcd)``, each ``(ncam, 3, H, W)`` float32 (RGB in [0, 1]; world XYZ metres, NaN invalid), by
-    the same function the training data went through (:func:`metadp_deploy.observation.camera_inputs`).
+    the same function the training data went through (:func:`metadp_deploy.observation.observation_inputs`,
+    all cameras in one native call).
 
     Raises:
         ValueError: a camera is missing or a frame is smaller than the model's input (``fit="crop"``).
     """
-    rgbs, pcds = [], []
+    images = []
     for name in camera_names:
         if name not in frames:
             raise ValueError(f"frames: camera {name!r} is missing (have {sorted(frames)})")
         f = frames[name]
-        rgb, xyz = camera_inputs(
-            f.rgb, f.depth, f.K, f.T_world_cam, config, depth_scale=f.depth_scale, camera=name
-        )
-        rgbs.append(rgb)
-        pcds.append(xyz)
-    return np.stack(rgbs), np.stack(pcds)
+        images.append(CameraImages(f.rgb, f.K, f.T_world_cam, f.depth, f.depth_scale, None, name))
+    return observation_inputs(images, config)
 
 
 class MetaDPPredictor:
