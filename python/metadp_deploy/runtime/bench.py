@@ -169,39 +169,65 @@ def bench_servo(seconds: float = 10.0, *, backend: str = "emulator") -> dict[str
             close()
 
 
-def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps: int = 0) -> dict[str, Any]:
-    """Per-stage latency (ms) of one keypose step on the twin UR3 (peg-insertion), p50/p99 over ``steps``.
+E2E_STAGES = ("camera", "preprocessing", "policy", "plan", "ik", "submit", "first_setpoint")
 
-    Stages: ``frame`` (render one twin frame), ``pointmaps`` (crop + organized point maps, pointproc),
-    ``policy`` (``MetaDPPolicy.predict`` on this host's device), ``plan`` (safety checks, straight-line plan
-    and
-    IK of the whole path), ``first_setpoint`` (target accepted → first setpoint sent by the servo loop), and
-    ``step_total`` (sum). Also the Zenoh round trip of a predict query without the model (``query_rtt``).
+
+def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps: int = 0) -> dict[str, Any]:
+    """Frame → first setpoint on the twin UR3 (peg-insertion) with a checkpoint: p50/p99 (ms) per stage
+    over ``steps`` keyposes, and the total from a frame in hand to the first setpoint.
+
+    Stages:
+
+    - ``camera``: render one twin RGB-D frame per camera and wrap it as a ``CameraFrame`` message. Not in
+      the total (a real camera delivers frames at its own rate); it runs while the arm is at rest, after
+      the previous motion settled, so it is never on the critical path of a step;
+    - ``preprocessing``: ``MetaDPPredictor.observe`` (the checkpoint's crop/resize, world point maps, RGB
+      CHW: ``observation.observation_inputs``, one native call for all cameras);
+    - ``policy``: ``MetaDPPredictor.infer`` (``MetaDPPolicy.predict`` on this host's device: input checks,
+      workspace normalisation, scene encoding, the denoising chain);
+    - ``plan`` / ``ik``: the driver's straight-line ruckig plan and the IK of its whole path at the servo
+      rate (``safety.joint_path``), timed apart on the same target just before it is submitted;
+    - ``submit``: ``DriverCore.submit`` as it runs in the step (every safety check, the plan, the IK of
+      the path, the joint speed/acceleration checks);
+    - ``first_setpoint``: target accepted → the servo loop's first setpoint of the motion (its ``moving``
+      status);
+    - ``total``: frame in hand (after ``camera``) → first setpoint, measured end to end (preprocessing +
+      policy + target + submit + first setpoint).
+
+    The target is a reachable 5 cm move from the current pose (the checkpoint's keypose is computed and
+    timed, but on the twin it may lie out of reach of a straight line), so every step runs the full plan.
     """
     from metadp_deploy.cameras.base import to_message
     from metadp_deploy.cameras.twin import TwinCamera
+    from metadp_deploy.motion import plan_linear
     from metadp_deploy.policy.api import MetaDPPolicy
     from metadp_deploy.runtime.deployment import build_driver_core, default_checkpoint
     from metadp_deploy.runtime.driver import DriverConfig
     from metadp_deploy.runtime.messages import MotionStatus, MotionTarget, PredictRequest, Sequencer
-    from metadp_deploy.runtime.predictor import MetaDPPredictor, frames_to_observation
-    from metadp_deploy.runtime.safety import SafetyConfig
+    from metadp_deploy.runtime.predictor import MetaDPPredictor
+    from metadp_deploy.runtime.safety import SafetyConfig, joint_path
     from metadp_deploy.sim.env import TwinEnv
 
     policy = MetaDPPolicy.from_checkpoint(checkpoint or default_checkpoint())
     pred = MetaDPPredictor(policy)
     env = TwinEnv("peg-insertion", robot="sim-ur3")
     lock = threading.RLock()
-    rows: dict[str, list[float]] = {k: [] for k in ("frame", "pointmaps", "policy", "plan", "first_setpoint")}
+    rows: dict[str, list[float]] = {k: [] for k in (*E2E_STAGES, "total")}
+    safety = SafetyConfig(watched_roles=())
     try:
         instructions = env.reset(0)
         env.robot.wait_state()
         cams = [TwinCamera(c, lock=lock, rng=np.random.default_rng(0)) for c in env.cameras]
-        statuses: list[tuple[float, MotionStatus]] = []
-        core = build_driver_core(
-            env.robot, DriverConfig(safety=SafetyConfig(watched_roles=())), robot_lock=lock
-        )
-        core.on_status = lambda s: statuses.append((time.perf_counter(), s))
+        moving = threading.Event()
+        t_moving = [0.0]
+
+        def on_status(s: MotionStatus) -> None:
+            if s.state == "moving" and not moving.is_set():
+                t_moving[0] = time.perf_counter()
+                moving.set()
+
+        core = build_driver_core(env.robot, DriverConfig(safety=safety), robot_lock=lock)
+        core.on_status = on_status
         core.start()
         seq = Sequencer("controller")
         labels = [env.task.stage_label(i) for i in range(3)]
@@ -212,10 +238,10 @@ def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps:
                 f = to_message(c.read())
                 f.seq = i + 1
                 frames[c.name] = f
-            t1 = time.perf_counter()
-            frames_to_observation(frames, pred.camera_names, pred.observation)
-            t2 = time.perf_counter()
             state = env.robot.read_state()
+            t1 = time.perf_counter()  # the frame is in hand
+            obs = pred.observe(frames)
+            t2 = time.perf_counter()
             req = PredictRequest(
                 meta_label=labels[i % 3],
                 instruction=instructions[0],
@@ -224,33 +250,43 @@ def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps:
                 steps=denoise_steps,
                 seed=i,
             )
-            pred(frames, req)
+            pred.infer(obs, req)
             t3 = time.perf_counter()
-            # Plan a reachable target (the untrained policy's keypose may be out of reach): 5 cm from here.
             goal = state.tcp_pose.copy()
             goal[2] += 0.05 if i % 2 == 0 else -0.05
-            statuses.clear()
-            st = core.submit(seq.stamp(MotionTarget(target_id=i, pose=goal, gripper_open=True)))
+            target = seq.stamp(MotionTarget(target_id=i, pose=goal, gripper_open=True))
+            # The plan and the IK apart, on the same target (not part of the step's critical path).
+            q_now = state.q
+            traj = plan_linear(core.kin.forward(q_now), goal, safety.limits)
+            t_plan = time.perf_counter()
+            joint_path(traj, core.kin, q_now, core.period)
+            t_ik = time.perf_counter()
+            moving.clear()
             t4 = time.perf_counter()
-            while not any(s.state == "moving" for _, s in statuses):
-                time.sleep(0.0002)
-            t5 = next(t for t, s in statuses if s.state == "moving")
-            core.wait_idle(20.0)
+            st = core.submit(target)
+            t5 = time.perf_counter()
             if st.state != "accepted":
                 raise RuntimeError(f"bench target refused: {st.reason}")
+            if not moving.wait(5.0):
+                raise RuntimeError("the servo loop did not start the motion within 5 s")
+            t6 = t_moving[0]
+            core.wait_idle(20.0)
             if i < 0:
                 continue
-            rows["frame"].append(t1 - t0)
-            rows["pointmaps"].append(t2 - t1)
+            rows["camera"].append(t1 - t0)
+            rows["preprocessing"].append(t2 - t1)
             rows["policy"].append(t3 - t2)
-            rows["plan"].append(t4 - t3)
-            rows["first_setpoint"].append(t5 - t4)
+            rows["plan"].append(t_plan - t3)
+            rows["ik"].append(t_ik - t_plan)
+            rows["submit"].append(t5 - t4)
+            rows["first_setpoint"].append(t6 - t5)
+            rows["total"].append((t6 - t1) - (t4 - t3))  # minus the apart timing of plan and IK
         core.close()
     finally:
         env.close()
-    total = np.sum([np.asarray(v) for v in rows.values()], axis=0)
     out: dict[str, Any] = {k: percentiles(v) for k, v in rows.items()}
-    out["step_total"] = percentiles(total)
     out["policy_device"] = str(policy.device)
     out["image_size"] = list(pred.image_size)
+    out["cameras"] = list(pred.camera_names)
+    out["denoise_steps"] = denoise_steps or "checkpoint"
     return out

@@ -73,18 +73,18 @@ class MetaDPPredictor:
         self.sampler = sampler
         self._lock = threading.Lock()
 
-    def __call__(
-        self, frames: dict[str, CameraFrame], request: PredictRequest
-    ) -> tuple[NDArray[np.float64], bool, float, float]:
+    def observe(self, frames: dict[str, CameraFrame]) -> Any:
+        """The frames as the model's ``Observation`` (the checkpoint's preprocessing, one native call)."""
         from metadp_deploy.policy.api import Observation
 
-        t0 = time.perf_counter()
         rgb, pcd = frames_to_observation(frames, self.camera_names, self.observation)
-        obs = Observation(rgb=rgb, pcd=pcd, camera_names=self.camera_names)
-        t1 = time.perf_counter()
+        return Observation(rgb=rgb, pcd=pcd, camera_names=self.camera_names)
+
+    def infer(self, observation: Any, request: PredictRequest) -> tuple[NDArray[np.float64], bool]:
+        """``(pose (7,), gripper_open)`` of the next keypose for an :meth:`observe` result."""
         with self._lock:
             kp = self.policy.predict(
-                obs,
+                observation,
                 request.ee_pose,
                 request.meta_label,
                 request.instruction,
@@ -92,12 +92,20 @@ class MetaDPPredictor:
                 seed=None if request.seed < 0 else request.seed,
                 sampler=self.sampler,
             )
-        t2 = time.perf_counter()
         pose = np.concatenate(
             [np.asarray(kp.position, np.float64), np.asarray(kp.quaternion_xyzw, np.float64)]
         )
         pose[3:] /= np.linalg.norm(pose[3:])
-        return pose, bool(kp.gripper_open), t1 - t0, t2 - t1
+        return pose, bool(kp.gripper_open)
+
+    def __call__(
+        self, frames: dict[str, CameraFrame], request: PredictRequest
+    ) -> tuple[NDArray[np.float64], bool, float, float]:
+        t0 = time.perf_counter()
+        obs = self.observe(frames)
+        t1 = time.perf_counter()
+        pose, gripper_open = self.infer(obs, request)
+        return pose, gripper_open, t1 - t0, time.perf_counter() - t1
 
 
 class ExpertPredictor:
