@@ -9,6 +9,8 @@
 //!
 //! Outputs are `(N, 3, H, W)` f32, NaN where the depth is invalid or out of range.
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 use crate::depth::{metres_f32, metres_u16, DepthFrame, DepthImage, Rays};
@@ -234,12 +236,19 @@ fn plan(i: usize, cam: &CameraFrame<'_>, p: &Preprocess) -> Result<Plan> {
     Ok(Plan { rows, cols, rays })
 }
 
-/// One task's output: rows `first_row..` of the six planes (R, G, B and X, Y, Z) of one camera.
+/// One task's output: rows `first_row..` of the six planes (R, G, B and X, Y, Z) of one camera. Every
+/// element is written once (the outputs need not be initialised).
 struct Rows<'o> {
     cam: usize,
     first_row: usize,
-    rgb: [&'o mut [f32]; 3],
-    xyz: [&'o mut [f32]; 3],
+    rgb: [&'o mut [MaybeUninit<f32>]; 3],
+    xyz: [&'o mut [MaybeUninit<f32>]; 3],
+}
+
+fn write_row(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
+    for (d, &v) in dst.iter_mut().zip(src) {
+        d.write(v);
+    }
 }
 
 /// Rows of output per task: about 16k pixels (as the depth kernels).
@@ -259,20 +268,18 @@ fn fill_rows_generic(cam: &CameraFrame<'_>, plan: &Plan, p: &Preprocess, out: &m
     let ow = p.width;
     let w = cam.width;
     let inv255 = (1.0_f64 / 255.0) as f32;
+    // One output row of each plane, computed here (in cache) and then written out.
     let mut z = vec![0.0_f32; ow];
+    let mut scratch = vec![0.0_f32; 6 * ow];
     let n_rows = out.rgb[0].len() / ow;
     for i in 0..n_rows {
         let r = out.first_row + i;
         let src_row = plan.rows[r] * w;
-        let span = i * ow..(i + 1) * ow;
+        let (rgb_rows, xyz_rows) = scratch.split_at_mut(3 * ow);
         // RGB: u8 → f32 × (1/255), channel planes.
         {
-            let [o0, o1, o2] = &mut out.rgb;
-            let (o0, o1, o2) = (
-                &mut o0[span.clone()],
-                &mut o1[span.clone()],
-                &mut o2[span.clone()],
-            );
+            let (o0, rest) = rgb_rows.split_at_mut(ow);
+            let (o1, o2) = rest.split_at_mut(ow);
             for (c, &sc) in plan.cols.iter().enumerate() {
                 let s = 3 * (src_row + sc);
                 o0[c] = f32::from(cam.rgb[s]) * inv255;
@@ -280,56 +287,71 @@ fn fill_rows_generic(cam: &CameraFrame<'_>, plan: &Plan, p: &Preprocess, out: &m
                 o2[c] = f32::from(cam.rgb[s + 2]) * inv255;
             }
         }
-        let [ox, oy, oz] = &mut out.xyz;
-        let (ox, oy, oz) = (&mut ox[span.clone()], &mut oy[span.clone()], &mut oz[span]);
-        match (cam.geometry, plan.rays.as_ref()) {
-            (Geometry::Depth(d), Some(rays)) => {
-                let (lo, hi) = (p.min_depth, p.max_depth);
-                match d.depth {
-                    DepthImage::U16(dd) => {
-                        let scale = d.depth_scale as f32;
-                        for (zc, &sc) in z.iter_mut().zip(&plan.cols) {
-                            *zc = metres_u16(dd[src_row + sc], scale, lo, hi);
+        {
+            let (ox, rest) = xyz_rows.split_at_mut(ow);
+            let (oy, oz) = rest.split_at_mut(ow);
+            match (cam.geometry, plan.rays.as_ref()) {
+                (Geometry::Depth(d), Some(rays)) => {
+                    let (lo, hi) = (p.min_depth, p.max_depth);
+                    match d.depth {
+                        DepthImage::U16(dd) => {
+                            let scale = d.depth_scale as f32;
+                            for (zc, &sc) in z.iter_mut().zip(&plan.cols) {
+                                *zc = metres_u16(dd[src_row + sc], scale, lo, hi);
+                            }
+                        }
+                        DepthImage::F32(dd) => {
+                            for (zc, &sc) in z.iter_mut().zip(&plan.cols) {
+                                *zc = metres_f32(dd[src_row + sc], lo, hi);
+                            }
                         }
                     }
-                    DepthImage::F32(dd) => {
-                        for (zc, &sc) in z.iter_mut().zip(&plan.cols) {
-                            *zc = metres_f32(dd[src_row + sc], lo, hi);
-                        }
+                    let (bx, by, bz) = (rays.bx[r], rays.by[r], rays.bz[r]);
+                    let [tx, ty, tz] = rays.t;
+                    for c in 0..ow {
+                        let zi = z[c];
+                        ox[c] = (rays.ax[c] + bx) * zi + tx;
+                        oy[c] = (rays.ay[c] + by) * zi + ty;
+                        oz[c] = (rays.az[c] + bz) * zi + tz;
                     }
                 }
-                let (bx, by, bz) = (rays.bx[r], rays.by[r], rays.bz[r]);
-                let [tx, ty, tz] = rays.t;
-                for c in 0..ow {
-                    let zi = z[c];
-                    ox[c] = (rays.ax[c] + bx) * zi + tx;
-                    oy[c] = (rays.ay[c] + by) * zi + ty;
-                    oz[c] = (rays.az[c] + bz) * zi + tz;
+                (Geometry::Points(pts), _) => {
+                    for (c, &sc) in plan.cols.iter().enumerate() {
+                        let s = 3 * (src_row + sc);
+                        ox[c] = pts[s];
+                        oy[c] = pts[s + 1];
+                        oz[c] = pts[s + 2];
+                    }
                 }
+                (Geometry::Depth(_), None) => unreachable!("a depth camera always has rays"),
             }
-            (Geometry::Points(pts), _) => {
-                for (c, &sc) in plan.cols.iter().enumerate() {
-                    let s = 3 * (src_row + sc);
-                    ox[c] = pts[s];
-                    oy[c] = pts[s + 1];
-                    oz[c] = pts[s + 2];
-                }
-            }
-            (Geometry::Depth(_), None) => unreachable!("a depth camera always has rays"),
         }
         if let Some(ws) = p.workspace {
-            for (o, a) in [ox, oy, oz].into_iter().zip(0..3) {
+            for (a, o) in xyz_rows.chunks_exact_mut(ow).enumerate() {
                 let (l, s) = (ws.lo[a], ws.span[a]);
                 for v in o.iter_mut() {
                     *v = (*v - l) / s * 2.0 - 1.0;
                 }
             }
         }
+        let span = i * ow..(i + 1) * ow;
+        for (k, row) in scratch.chunks_exact(ow).enumerate() {
+            let dst = if k < 3 {
+                &mut out.rgb[k]
+            } else {
+                &mut out.xyz[k - 3]
+            };
+            write_row(&mut dst[span.clone()], row);
+        }
     }
 }
 
 /// Split one camera's `(3, H, W)` block into its three planes, each into chunks of `step` floats.
-fn plane_chunks(block: &mut [f32], plane: usize, step: usize) -> [Vec<&mut [f32]>; 3] {
+fn plane_chunks(
+    block: &mut [MaybeUninit<f32>],
+    plane: usize,
+    step: usize,
+) -> [Vec<&mut [MaybeUninit<f32>]>; 3] {
     let (a, rest) = block.split_at_mut(plane);
     let (b, c) = rest.split_at_mut(plane);
     [
@@ -346,6 +368,39 @@ pub fn preprocess(
     p: &Preprocess,
     rgb_out: &mut [f32],
     xyz_out: &mut [f32],
+) -> Result<()> {
+    // SAFETY: `MaybeUninit<f32>` has the layout of `f32`, and only initialised values are written.
+    let as_uninit = |s: &mut [f32]| unsafe {
+        std::slice::from_raw_parts_mut(s.as_mut_ptr().cast::<MaybeUninit<f32>>(), s.len())
+    };
+    preprocess_into(cameras, p, as_uninit(rgb_out), as_uninit(xyz_out))
+}
+
+/// [`preprocess`] into new vectors (not zeroed first: every element is written once).
+pub fn preprocess_vec(cameras: &[CameraFrame<'_>], p: &Preprocess) -> Result<(Vec<f32>, Vec<f32>)> {
+    let len = cameras.len() * 3 * p.height * p.width;
+    let mut rgb: Vec<f32> = Vec::with_capacity(len);
+    let mut xyz: Vec<f32> = Vec::with_capacity(len);
+    preprocess_into(
+        cameras,
+        p,
+        &mut rgb.spare_capacity_mut()[..len],
+        &mut xyz.spare_capacity_mut()[..len],
+    )?;
+    // SAFETY: `preprocess_into` returned Ok, so its tasks, which tile both outputs exactly, wrote every
+    // one of the `len` elements.
+    unsafe {
+        rgb.set_len(len);
+        xyz.set_len(len);
+    }
+    Ok((rgb, xyz))
+}
+
+fn preprocess_into(
+    cameras: &[CameraFrame<'_>],
+    p: &Preprocess,
+    rgb_out: &mut [MaybeUninit<f32>],
+    xyz_out: &mut [MaybeUninit<f32>],
 ) -> Result<()> {
     let (oh, ow) = (p.height, p.width);
     let plane = oh * ow;

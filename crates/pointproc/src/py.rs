@@ -351,12 +351,7 @@ fn preprocess_frames<'py>(
         max_depth,
         ws,
     )?;
-    let (rgb, xyz) = py.detach(|| {
-        let len = n * 3 * height * width;
-        let mut rgb = vec![0.0_f32; len];
-        let mut xyz = vec![0.0_f32; len];
-        preprocess::preprocess(&cams, &p, &mut rgb, &mut xyz).map(|()| (rgb, xyz))
-    })?;
+    let (rgb, xyz) = py.detach(|| preprocess::preprocess_vec(&cams, &p))?;
     let shape = (n, 3, height, width);
     let rgb = Array4::from_shape_vec(shape, rgb).map_err(|e| value_err(e.to_string()))?;
     let xyz = Array4::from_shape_vec(shape, xyz).map_err(|e| value_err(e.to_string()))?;

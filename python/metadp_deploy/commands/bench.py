@@ -20,6 +20,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--denoise-steps", type=int, default=0, help="e2e: denoising steps (default: checkpoint's)"
     )
     parser.add_argument(
+        "--threads", type=int, default=0, help="e2e: torch threads for the policy (default 0: torch's)"
+    )
+    parser.add_argument(
         "--messages", type=int, default=300, help="transport: messages per kind (default 300)"
     )
     parser.add_argument("--no-shm", action="store_true", help="transport: shared memory off")
@@ -49,13 +52,17 @@ def main(args: argparse.Namespace) -> int:
         for name in ("keyposes", "messages", "seconds")
         if not getattr(args, name) > 0
     ]
+    if args.threads < 0:
+        problems.append(f"--threads: expected >= 0 (0: torch's default), got {args.threads}")
     if args.denoise_steps < 0:
         problems.append(f"--denoise-steps: expected >= 0 (0: the checkpoint's), got {args.denoise_steps}")
     if problems:
         raise UsageError("; ".join(problems))
     result: dict[str, object]
     if args.what == "e2e":
-        result = bench.bench_e2e(args.keyposes, checkpoint=args.checkpoint, denoise_steps=args.denoise_steps)
+        result = bench.bench_e2e(
+            args.keyposes, checkpoint=args.checkpoint, denoise_steps=args.denoise_steps, threads=args.threads
+        )
     elif args.what == "transport":
         result = dict(bench.bench_transport(args.messages, shared_memory=not args.no_shm))
     else:

@@ -172,7 +172,9 @@ def bench_servo(seconds: float = 10.0, *, backend: str = "emulator") -> dict[str
 E2E_STAGES = ("camera", "preprocessing", "policy", "plan", "ik", "submit", "first_setpoint")
 
 
-def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps: int = 0) -> dict[str, Any]:
+def bench_e2e(
+    steps: int = 20, *, checkpoint: Path | None = None, denoise_steps: int = 0, threads: int = 0
+) -> dict[str, Any]:
     """Frame → first setpoint on the twin UR3 (peg-insertion) with a checkpoint: p50/p99 (ms) per stage
     over ``steps`` keyposes, and the total from a frame in hand to the first setpoint.
 
@@ -194,9 +196,14 @@ def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps:
     - ``total``: frame in hand (after ``camera``) → first setpoint, measured end to end (preprocessing +
       policy + target + submit + first setpoint).
 
+    ``threads``: torch's intra-op threads for the policy (0: torch's default, one per core). On a loaded
+    2-core host one thread is much faster than two (the threads wait for each other at every op).
+
     The target is a reachable 5 cm move from the current pose (the checkpoint's keypose is computed and
     timed, but on the twin it may lie out of reach of a straight line), so every step runs the full plan.
     """
+    import torch
+
     from metadp_deploy.cameras.base import to_message
     from metadp_deploy.cameras.twin import TwinCamera
     from metadp_deploy.motion import plan_linear
@@ -208,6 +215,10 @@ def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps:
     from metadp_deploy.runtime.safety import SafetyConfig, joint_path
     from metadp_deploy.sim.env import TwinEnv
 
+    if threads < 0:
+        raise ValueError(f"threads: expected >= 0 (0: torch's default), got {threads}")
+    if threads:
+        torch.set_num_threads(threads)
     policy = MetaDPPolicy.from_checkpoint(checkpoint or default_checkpoint())
     pred = MetaDPPredictor(policy)
     env = TwinEnv("peg-insertion", robot="sim-ur3")
@@ -254,7 +265,6 @@ def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps:
             t3 = time.perf_counter()
             goal = state.tcp_pose.copy()
             goal[2] += 0.05 if i % 2 == 0 else -0.05
-            target = seq.stamp(MotionTarget(target_id=i, pose=goal, gripper_open=True))
             # The plan and the IK apart, on the same target (not part of the step's critical path).
             q_now = state.q
             traj = plan_linear(core.kin.forward(q_now), goal, safety.limits)
@@ -263,7 +273,7 @@ def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps:
             t_ik = time.perf_counter()
             moving.clear()
             t4 = time.perf_counter()
-            st = core.submit(target)
+            st = core.submit(seq.stamp(MotionTarget(target_id=i, pose=goal, gripper_open=True)))
             t5 = time.perf_counter()
             if st.state != "accepted":
                 raise RuntimeError(f"bench target refused: {st.reason}")
@@ -280,7 +290,7 @@ def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps:
             rows["ik"].append(t_ik - t_plan)
             rows["submit"].append(t5 - t4)
             rows["first_setpoint"].append(t6 - t5)
-            rows["total"].append((t6 - t1) - (t4 - t3))  # minus the apart timing of plan and IK
+            rows["total"].append((t6 - t1) - (t4 - t3))  # without the apart timing of plan and IK
         core.close()
     finally:
         env.close()
@@ -289,4 +299,5 @@ def bench_e2e(steps: int = 20, *, checkpoint: Path | None = None, denoise_steps:
     out["image_size"] = list(pred.image_size)
     out["cameras"] = list(pred.camera_names)
     out["denoise_steps"] = denoise_steps or "checkpoint"
+    out["torch_threads"] = torch.get_num_threads()
     return out
