@@ -7,14 +7,16 @@ Per camera count (1 and 4) and fit (the paper's centre crop of 640×480 to 256×
 frames:
 
 - ``numpy (old)``: ``tests/pointproc/observation_reference.py``: the pre-native ``camera_inputs`` per camera
-  (numpy crop copy / gather, pointproc's organized depth map, transposes, RGB × 1/255), ``np.stack``, then
-  the policy's ``Workspace.normalize`` (torch);
-- ``native``: ``observation.observation_inputs`` (one ``pointproc.preprocess_frames`` call), then the same
-  torch normalisation (what the predictor does today: the policy normalises);
-- ``native + workspace``: ``observation_inputs(..., workspace=(lo, hi))``, normalisation fused in.
+  (numpy crop copy / gather, pointproc's organized depth map, transposes, RGB × 1/255), then ``np.stack``;
+- ``native``: ``observation.observation_inputs`` (one ``pointproc.preprocess_frames`` call): what the
+  dataset and the predictor run;
+- ``numpy (old) + torch normalise``: the old path, then the policy's ``Workspace.normalize`` (torch), as
+  ``MetaDPPolicy.predict`` does to the point maps;
+- ``native, normalisation fused``: ``observation_inputs(..., workspace=(lo, hi))``: the same result in the
+  one native pass.
 
 Each row is checked against the reference before it is timed. Reported: the median of the per-round
-medians (ms per call) and the same-round ratio to the old path.
+medians (ms per call) and the same-round ratio to the old path of the same output.
 """
 
 from __future__ import annotations
@@ -99,23 +101,37 @@ def main() -> int:
 
     def runners(cfg: ObservationConfig, frames: list[CameraImages]) -> dict[str, Callable[[], Any]]:
         def old() -> Any:
-            rgb, xyz = ref.observation_reference(frames, cfg)
-            return rgb, ws.normalize(torch.from_numpy(xyz), dim=-3).numpy()
+            return ref.observation_reference(frames, cfg)
 
         def native() -> Any:
-            rgb, xyz = observation_inputs(frames, cfg)
+            return observation_inputs(frames, cfg)
+
+        def old_normalised() -> Any:
+            rgb, xyz = ref.observation_reference(frames, cfg)
             return rgb, ws.normalize(torch.from_numpy(xyz), dim=-3).numpy()
 
         def fused() -> Any:
             return observation_inputs(frames, cfg, workspace=(LO, HI))
 
-        return {"numpy (old)": old, "native": native, "native + workspace": fused}
+        return {
+            "numpy (old)": old,
+            "native": native,
+            "numpy (old) + torch normalise": old_normalised,
+            "native, normalisation fused": fused,
+        }
+
+    baseline = {
+        "numpy (old)": "numpy (old)",
+        "native": "numpy (old)",
+        "numpy (old) + torch normalise": "numpy (old) + torch normalise",
+        "native, normalisation fused": "numpy (old) + torch normalise",
+    }
 
     # Check every path against the reference first.
     for _fit, _n, cfg, frames in cases:
-        want = runners(cfg, frames)["numpy (old)"]()
-        for name, fn in runners(cfg, frames).items():
-            got = fn()
+        paths = runners(cfg, frames)
+        for name, fn in paths.items():
+            got, want = fn(), paths[baseline[name]]()
             np.testing.assert_array_equal(got[0], want[0], err_msg=name)
             np.testing.assert_allclose(got[1], want[1], rtol=0, atol=1e-6, equal_nan=True, err_msg=name)
     times: dict[tuple[str, int, str], list[float]] = {}
@@ -125,7 +141,7 @@ def main() -> int:
             row = {name: _median_ms(fn, args.reps) for name, fn in runners(cfg, frames).items()}
             for name, ms in row.items():
                 times.setdefault((fit, n, name), []).append(ms)
-                ratios.setdefault((fit, n, name), []).append(row["numpy (old)"] / ms)
+                ratios.setdefault((fit, n, name), []).append(row[baseline[name]] / ms)
     load1 = os.getloadavg()
     lines = [
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -133,7 +149,7 @@ def main() -> int:
         f"threads, torch {args.threads} threads; load average {load0[0]:.1f} before, {load1[0]:.1f} after; "
         f"{args.rounds} rounds × {args.reps} calls (median of round medians).",
         "",
-        "| fit (640×480 → 256²) | cameras | path | ms per call | same-round speed-up vs old |",
+        "| fit (640×480 → 256²) | cameras | path | ms per call | same-round speed-up vs the old row above |",
         "|---|---|---|---|---|",
     ]
     for (fit, n, name), ms in times.items():

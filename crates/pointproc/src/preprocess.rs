@@ -183,6 +183,8 @@ pub fn nearest_index(size_in: usize, size_out: usize) -> Vec<usize> {
 struct Plan {
     rows: Vec<usize>,
     cols: Vec<usize>,
+    /// `Some(c0)` when the columns are `c0, c0 + 1, ...` (a crop): rows are then read as slices.
+    first_col: Option<usize>,
     rays: Option<Rays>,
 }
 
@@ -218,6 +220,7 @@ fn plan(i: usize, cam: &CameraFrame<'_>, p: &Preprocess) -> Result<Plan> {
         return Ok(Plan {
             rows: (r0..r0 + oh).collect(),
             cols: (c0..c0 + ow).collect(),
+            first_col: Some(c0),
             rays,
         });
     }
@@ -233,7 +236,12 @@ fn plan(i: usize, cam: &CameraFrame<'_>, p: &Preprocess) -> Result<Plan> {
         )),
         Geometry::Points(_) => None,
     };
-    Ok(Plan { rows, cols, rays })
+    Ok(Plan {
+        rows,
+        cols,
+        first_col: None,
+        rays,
+    })
 }
 
 /// One task's output: rows `first_row..` of the six planes (R, G, B and X, Y, Z) of one camera. Every
@@ -280,11 +288,21 @@ fn fill_rows_generic(cam: &CameraFrame<'_>, plan: &Plan, p: &Preprocess, out: &m
         {
             let (o0, rest) = rgb_rows.split_at_mut(ow);
             let (o1, o2) = rest.split_at_mut(ow);
-            for (c, &sc) in plan.cols.iter().enumerate() {
-                let s = 3 * (src_row + sc);
-                o0[c] = f32::from(cam.rgb[s]) * inv255;
-                o1[c] = f32::from(cam.rgb[s + 1]) * inv255;
-                o2[c] = f32::from(cam.rgb[s + 2]) * inv255;
+            if let Some(c0) = plan.first_col {
+                let px = &cam.rgb[3 * (src_row + c0)..3 * (src_row + c0 + ow)];
+                let planes = o0.iter_mut().zip(o1.iter_mut()).zip(o2.iter_mut());
+                for (((a, b), c), q) in planes.zip(px.chunks_exact(3)) {
+                    *a = f32::from(q[0]) * inv255;
+                    *b = f32::from(q[1]) * inv255;
+                    *c = f32::from(q[2]) * inv255;
+                }
+            } else {
+                for (c, &sc) in plan.cols.iter().enumerate() {
+                    let s = 3 * (src_row + sc);
+                    o0[c] = f32::from(cam.rgb[s]) * inv255;
+                    o1[c] = f32::from(cam.rgb[s + 1]) * inv255;
+                    o2[c] = f32::from(cam.rgb[s + 2]) * inv255;
+                }
             }
         }
         {
@@ -296,23 +314,39 @@ fn fill_rows_generic(cam: &CameraFrame<'_>, plan: &Plan, p: &Preprocess, out: &m
                     match d.depth {
                         DepthImage::U16(dd) => {
                             let scale = d.depth_scale as f32;
-                            for (zc, &sc) in z.iter_mut().zip(&plan.cols) {
-                                *zc = metres_u16(dd[src_row + sc], scale, lo, hi);
+                            if let Some(c0) = plan.first_col {
+                                let src = &dd[src_row + c0..src_row + c0 + ow];
+                                for (zc, &di) in z.iter_mut().zip(src) {
+                                    *zc = metres_u16(di, scale, lo, hi);
+                                }
+                            } else {
+                                for (zc, &sc) in z.iter_mut().zip(&plan.cols) {
+                                    *zc = metres_u16(dd[src_row + sc], scale, lo, hi);
+                                }
                             }
                         }
                         DepthImage::F32(dd) => {
-                            for (zc, &sc) in z.iter_mut().zip(&plan.cols) {
-                                *zc = metres_f32(dd[src_row + sc], lo, hi);
+                            if let Some(c0) = plan.first_col {
+                                let src = &dd[src_row + c0..src_row + c0 + ow];
+                                for (zc, &m) in z.iter_mut().zip(src) {
+                                    *zc = metres_f32(m, lo, hi);
+                                }
+                            } else {
+                                for (zc, &sc) in z.iter_mut().zip(&plan.cols) {
+                                    *zc = metres_f32(dd[src_row + sc], lo, hi);
+                                }
                             }
                         }
                     }
                     let (bx, by, bz) = (rays.bx[r], rays.by[r], rays.bz[r]);
                     let [tx, ty, tz] = rays.t;
+                    let (ax, ay, az) = (&rays.ax[..ow], &rays.ay[..ow], &rays.az[..ow]);
+                    let (ox, oy, oz, z) = (&mut ox[..ow], &mut oy[..ow], &mut oz[..ow], &z[..ow]);
                     for c in 0..ow {
                         let zi = z[c];
-                        ox[c] = (rays.ax[c] + bx) * zi + tx;
-                        oy[c] = (rays.ay[c] + by) * zi + ty;
-                        oz[c] = (rays.az[c] + bz) * zi + tz;
+                        ox[c] = (ax[c] + bx) * zi + tx;
+                        oy[c] = (ay[c] + by) * zi + ty;
+                        oz[c] = (az[c] + bz) * zi + tz;
                     }
                 }
                 (Geometry::Points(pts), _) => {
