@@ -49,11 +49,14 @@ class Observation:
         rgb: ``(ncam, 3, H, W)`` float32 in [0, 1].
         pcd: ``(ncam, 3, H, W)`` float32 organized world XYZ (metres), NaN where depth is invalid.
         camera_names: camera of each slot; reordered to the model's order when it is a permutation of it.
+        normalized: ``pcd`` is already in the policy's workspace cube [-1, 1]³ (``observation_inputs``
+            with ``workspace=`` the policy's bounds, bit-identical to ``Workspace.normalize``).
     """
 
     rgb: NDArray[np.float32] | torch.Tensor
     pcd: NDArray[np.float32] | torch.Tensor
     camera_names: tuple[str, ...]
+    normalized: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,7 +212,7 @@ class MetaDPPolicy:
         lang, lang_mask = self.bank.batch([instruction], self.device)
         dev = self.device
         rgb_b = rgb[None].to(dev)
-        pcd_b = self.workspace.normalize(pcd, dim=-3)[None].to(dev)
+        pcd_b = (pcd if observation.normalized else self.workspace.normalize(pcd, dim=-3))[None].to(dev)
         ee_b = self.workspace.normalize(pose[:3])[None].to(dev)
         gen = self._generator if seed is None else torch.Generator(device="cpu").manual_seed(seed)
         t0 = time.perf_counter()

@@ -28,11 +28,16 @@ __all__ = ["ExpertPredictor", "MetaDPPredictor", "frames_to_observation"]
 
 
 def frames_to_observation(
-    frames: dict[str, CameraFrame], camera_names: tuple[str, ...], config: ObservationConfig
+    frames: dict[str, CameraFrame],
+    camera_names: tuple[str, ...],
+    config: ObservationConfig,
+    *,
+    workspace: tuple[NDArray[np.float32], NDArray[np.float32]] | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """``(rgb, pcd)``, each ``(ncam, 3, H, W)`` float32 (RGB in [0, 1]; world XYZ metres, NaN invalid), by
     the same function the training data went through (:func:`metadp_deploy.observation.observation_inputs`,
-    all cameras in one native call).
+    all cameras in one native call). With ``workspace=(lo, hi)`` the points come normalised into that box's
+    cube [-1, 1]³ in the same pass.
 
     Raises:
         ValueError: a camera is missing or a frame is smaller than the model's input (``fit="crop"``).
@@ -43,7 +48,7 @@ def frames_to_observation(
             raise ValueError(f"frames: camera {name!r} is missing (have {sorted(frames)})")
         f = frames[name]
         images.append(CameraImages(f.rgb, f.K, f.T_world_cam, f.depth, f.depth_scale, None, name))
-    return observation_inputs(images, config)
+    return observation_inputs(images, config, workspace=workspace)
 
 
 class MetaDPPredictor:
@@ -74,11 +79,15 @@ class MetaDPPredictor:
         self._lock = threading.Lock()
 
     def observe(self, frames: dict[str, CameraFrame]) -> Any:
-        """The frames as the model's ``Observation`` (the checkpoint's preprocessing, one native call)."""
+        """The frames as the model's ``Observation``: the checkpoint's preprocessing and the policy's
+        workspace normalisation, in one native call."""
         from metadp_deploy.policy.api import Observation
 
-        rgb, pcd = frames_to_observation(frames, self.camera_names, self.observation)
-        return Observation(rgb=rgb, pcd=pcd, camera_names=self.camera_names)
+        ws = self.policy.workspace
+        rgb, pcd = frames_to_observation(
+            frames, self.camera_names, self.observation, workspace=(ws.lo.numpy(), ws.hi.numpy())
+        )
+        return Observation(rgb=rgb, pcd=pcd, camera_names=self.camera_names, normalized=True)
 
     def infer(self, observation: Any, request: PredictRequest) -> tuple[NDArray[np.float64], bool]:
         """``(pose (7,), gripper_open)`` of the next keypose for an :meth:`observe` result."""
