@@ -80,7 +80,8 @@ def preprocess_frames(
     workspace: _Box = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Camera frames → ((N, 3, H, W) RGB in [0, 1], (N, 3, H, W) world XYZ, or XYZ in [-1, 1] with a
-    ``workspace``; NaN where the depth is invalid). ``fit`` is ``"crop"`` or ``"resize"``."""
+    ``workspace``; NaN where the depth is invalid). ``fit`` is ``"crop"`` or ``"resize"``. The GIL is
+    released for calls of 2**20 output pixels or more (shorter ones are faster holding it)."""
 
 def crop_box(
     points: NDArray[np.float32], lo: NDArray[np.float32], hi: NDArray[np.float32]

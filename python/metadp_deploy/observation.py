@@ -7,8 +7,11 @@ with exactly the preprocessing it was trained with (a model trained on resized f
 Per camera: fit the frame to the model's square input (centre crop with the intrinsics adjusted, or a
 nearest resize), back-project the depth to organized world points (or take stored world points), optionally
 map them into the workspace cube [-1, 1]³, and turn RGB into float CHW in [0, 1]. All cameras go through
-one native call (``pointproc``'s ``preprocess_frames``: Rust, GIL released, cameras and rows in parallel);
-this module checks the arguments and names the camera in every error.
+one native call (``pointproc``'s ``preprocess_frames``: Rust, cameras and rows in parallel on pointproc's
+pool, the GIL released for calls of 2**20 output pixels or more; a shorter call, such as 4 cameras of
+256×256 in well under a millisecond, keeps it, since getting the GIL back from a busy Python thread costs
+up to the interpreter's 5 ms switch interval); this module checks the arguments and names the camera in
+every error.
 """
 
 from __future__ import annotations

@@ -231,6 +231,9 @@ fn merge_frames<'py>(
 
 type Planes<'py> = Bound<'py, PyArray4<f32>>;
 
+/// Output pixels (all cameras) from which `preprocess_frames` releases the GIL (about 2 ms of work).
+const GIL_RELEASE_PIXELS: usize = 1 << 20;
+
 /// One camera of `preprocess_frames`, validated (errors prefixed with the camera's name).
 fn preprocess_camera<'a>(
     name: &str,
@@ -351,7 +354,14 @@ fn preprocess_frames<'py>(
         max_depth,
         ws,
     )?;
-    let (rgb, xyz) = py.detach(|| preprocess::preprocess_vec(&cams, &p))?;
+    // A short call keeps the GIL: handing it back to a busy Python thread (a twin's physics, a servo loop)
+    // costs the caller up to the interpreter's switch interval (5 ms) to get it back, 30x the work of
+    // one 256x256 camera. Calls of `GIL_RELEASE_PIXELS` output pixels or more run without it.
+    let (rgb, xyz) = if n * height * width >= GIL_RELEASE_PIXELS {
+        py.detach(|| preprocess::preprocess_vec(&cams, &p))?
+    } else {
+        preprocess::preprocess_vec(&cams, &p)?
+    };
     let shape = (n, 3, height, width);
     let rgb = Array4::from_shape_vec(shape, rgb).map_err(|e| value_err(e.to_string()))?;
     let xyz = Array4::from_shape_vec(shape, xyz).map_err(|e| value_err(e.to_string()))?;
