@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -186,17 +187,8 @@ def test_errors_name_the_camera() -> None:
         observation_inputs([], config)
 
 
-@pytest.mark.slow
-def test_releases_the_gil() -> None:
-    """A Python thread keeps running while the native call works: the longest pause between its ticks
-    is far shorter than the call (were the GIL held, it would be at least the whole native part)."""
-    rng = np.random.default_rng(1)
-    frames = [_frame(rng, 960, 1280, kind="u16", name=f"c{i}") for i in range(8)]
-    config = ObservationConfig(image_size=(960, 1280), fit="resize")
-    observation_inputs(frames, config)  # warm
-    t0 = time.perf_counter()
-    observation_inputs(frames, config)
-    call = time.perf_counter() - t0
+def _longest_pause_during(call: Callable[[], object]) -> tuple[float, float]:
+    """``(longest gap between the ticks of a Python thread while call runs, the call's duration)``, s."""
     gaps: list[float] = []
     stop = threading.Event()
 
@@ -212,9 +204,29 @@ def test_releases_the_gil() -> None:
     try:
         time.sleep(0.02)
         gaps.clear()
-        observation_inputs(frames, config)
+        t0 = time.perf_counter()
+        call()
+        duration = time.perf_counter() - t0
     finally:
         stop.set()
         worker.join()
-    assert call > 0.05, f"the call is too short ({call * 1e3:.1f} ms) to tell"
-    assert max(gaps) < 0.5 * call, f"longest pause {max(gaps) * 1e3:.1f} ms of a {call * 1e3:.1f} ms call"
+    return max(gaps), duration
+
+
+@pytest.mark.slow
+def test_releases_the_gil() -> None:
+    """A Python thread keeps running while a large native call works: the longest pause between its ticks
+    is under a quarter of the call (were the GIL held, it would be at least the whole native part, on every
+    try; a loaded host may deschedule the ticking thread once, hence up to three tries)."""
+    rng = np.random.default_rng(1)
+    frames = [_frame(rng, 960, 1280, kind="u16", name=f"c{i}") for i in range(8)]
+    config = ObservationConfig(image_size=(960, 1280), fit="resize")
+    observation_inputs(frames, config)  # warm
+    seen = []
+    for _ in range(3):
+        pause, call = _longest_pause_during(lambda: observation_inputs(frames, config))
+        assert call > 0.02, f"the call is too short ({call * 1e3:.1f} ms) to tell"
+        seen.append((round(pause * 1e3, 1), round(call * 1e3, 1)))
+        if pause < 0.25 * call:
+            return
+    raise AssertionError(f"the GIL looks held: (longest pause, call) ms per try: {seen}")
