@@ -137,3 +137,81 @@ mod feature_fps {
         }
     }
 }
+
+mod preprocess_props {
+    use _pointproc::depth::{self, DepthFrame, DepthImage, Filter};
+    use _pointproc::geometry::{Intrinsics, Pose};
+    use _pointproc::preprocess::{
+        nearest_index, preprocess, CameraFrame, Fit, Geometry, Preprocess, Workspace,
+    };
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        /// A resize equals the organized map of the whole frame, then the nearest gather, transposed,
+        /// bit for bit (and RGB × float32(1/255)).
+        #[test]
+        fn resize_equals_organized_then_gather(
+            w in 1_usize..24, h in 1_usize..24, ow in 1_usize..24, oh in 1_usize..24,
+            seed in any::<u64>(), fx in 50.0_f64..900.0, cx in -5.0_f64..30.0, cy in -5.0_f64..30.0,
+        ) {
+            let mut s = seed;
+            let mut next = || { s = s.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407); (s >> 33) as u32 };
+            let d: Vec<u16> = (0..w * h).map(|_| (next() % 4000) as u16).collect();
+            let rgb: Vec<u8> = (0..3 * w * h).map(|_| (next() % 256) as u8).collect();
+            let k = Intrinsics::from_matrix(&[fx, 0.0, cx, 0.0, fx * 1.1, cy, 0.0, 0.0, 1.0]).unwrap();
+            let pose = Pose::from_matrix(&[0.0, 0.0, 1.0, 0.3, -1.0, 0.0, 0.0, 0.1, 0.0, -1.0, 0.0, 0.7, 0.0, 0.0, 0.0, 1.0]).unwrap();
+            let frame = DepthFrame::new(DepthImage::U16(&d), w, h, k, pose, 0.001).unwrap();
+            let cam = CameraFrame::new(&rgb, w, h, Geometry::Depth(frame)).unwrap();
+            let p = Preprocess::new(oh, ow, Fit::Resize, 0.2, 3.0, None).unwrap();
+            let mut rgb_o = vec![0.0; 3 * ow * oh];
+            let mut xyz_o = vec![0.0; 3 * ow * oh];
+            preprocess(&[cam], &p, &mut rgb_o, &mut xyz_o).unwrap();
+            let mut full = vec![0.0; 3 * w * h];
+            depth::organized(&frame, &Filter::new(0.2, 3.0, None).unwrap(), &mut full).unwrap();
+            let (rows, cols) = (nearest_index(h, oh), nearest_index(w, ow));
+            let inv = (1.0_f64 / 255.0) as f32;
+            for r in 0..oh {
+                for c in 0..ow {
+                    let src = rows[r] * w + cols[c];
+                    for a in 0..3 {
+                        let o = a * ow * oh + r * ow + c;
+                        prop_assert_eq!(xyz_o[o].to_bits(), full[3 * src + a].to_bits());
+                        prop_assert_eq!(rgb_o[o], f32::from(rgb[3 * src + a]) * inv);
+                    }
+                }
+            }
+        }
+
+        /// No input makes the preprocessing panic: every problem is an `Err`.
+        #[test]
+        fn preprocess_never_panics(
+            w in 1_usize..12, h in 1_usize..12, ow in 0_usize..14, oh in 0_usize..14,
+            crop in any::<bool>(), points in any::<bool>(),
+            vals in prop::collection::vec(any::<f32>(), 0..500),
+            lo in prop::array::uniform3(any::<f32>()), hi in prop::array::uniform3(any::<f32>()),
+            range in (any::<f64>(), any::<f64>()),
+        ) {
+            let rgb = vec![7_u8; 3 * w * h];
+            let geometry = if points {
+                Geometry::Points(&vals[..vals.len().min(3 * w * h)])
+            } else {
+                let k = Intrinsics::from_matrix(&[300.0, 0.0, 4.0, 0.0, 300.0, 4.0, 0.0, 0.0, 1.0]).unwrap();
+                let n = vals.len().min(w * h);
+                let Ok(f) = DepthFrame::new(DepthImage::F32(&vals[..n]), w, h, k, Pose::identity(), 1.0) else { return Ok(()) };
+                Geometry::Depth(f)
+            };
+            let Ok(cam) = CameraFrame::new(&rgb, w, h, geometry) else { return Ok(()) };
+            let ws = Workspace::new(lo, hi).ok();
+            let fit = if crop { Fit::Crop } else { Fit::Resize };
+            let Ok(p) = Preprocess::new(oh, ow, fit, range.0, range.1, ws) else { return Ok(()) };
+            let mut a = vec![0.0; 3 * ow * oh];
+            let mut b = vec![0.0; 3 * ow * oh];
+            let _ = preprocess(&[cam, cam], &p, &mut a, &mut b);
+            let mut a2 = vec![0.0; 6 * ow * oh];
+            let mut b2 = vec![0.0; 6 * ow * oh];
+            let _ = preprocess(&[cam, cam], &p, &mut a2, &mut b2);
+        }
+    }
+}
