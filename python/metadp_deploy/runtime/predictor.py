@@ -1,7 +1,7 @@
 """Policy adapters for the policy node: camera frames + request → keypose.
 
 - :class:`MetaDPPredictor`: the MetaDP network. Frames go through the training data's preprocessing
-  (:func:`metadp_deploy.observation.camera_inputs` with the checkpoint's ``observation`` settings: centre
+  (:func:`metadp_deploy.observation.observation_inputs` with the checkpoint's ``observation`` settings: centre
   crop or nearest resize, organized world point maps, depth range) and then to ``MetaDPPolicy.predict``.
 - :class:`ExpertPredictor`: the twin's scripted expert behind the same interface (a reference run for the
   pipeline and the "expert" row of the success table; it needs the twin in the same process).
@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from metadp_deploy.motion.rotations import matrix_to_pose
-from metadp_deploy.observation import ObservationConfig, camera_inputs
+from metadp_deploy.observation import CameraImages, ObservationConfig, observation_inputs
 from metadp_deploy.runtime.messages import CameraFrame, PredictRequest
 
 logger = logging.getLogger(__name__)
@@ -28,25 +28,27 @@ __all__ = ["ExpertPredictor", "MetaDPPredictor", "frames_to_observation"]
 
 
 def frames_to_observation(
-    frames: dict[str, CameraFrame], camera_names: tuple[str, ...], config: ObservationConfig
+    frames: dict[str, CameraFrame],
+    camera_names: tuple[str, ...],
+    config: ObservationConfig,
+    *,
+    workspace: tuple[NDArray[np.float32], NDArray[np.float32]] | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """``(rgb, pcd)``, each ``(ncam, 3, H, W)`` float32 (RGB in [0, 1]; world XYZ metres, NaN invalid), by
-    the same function the training data went through (:func:`metadp_deploy.observation.camera_inputs`).
+    the same function the training data went through (:func:`metadp_deploy.observation.observation_inputs`,
+    all cameras in one native call). With ``workspace=(lo, hi)`` the points come normalised into that box's
+    cube [-1, 1]³ in the same pass.
 
     Raises:
         ValueError: a camera is missing or a frame is smaller than the model's input (``fit="crop"``).
     """
-    rgbs, pcds = [], []
+    images = []
     for name in camera_names:
         if name not in frames:
             raise ValueError(f"frames: camera {name!r} is missing (have {sorted(frames)})")
         f = frames[name]
-        rgb, xyz = camera_inputs(
-            f.rgb, f.depth, f.K, f.T_world_cam, config, depth_scale=f.depth_scale, camera=name
-        )
-        rgbs.append(rgb)
-        pcds.append(xyz)
-    return np.stack(rgbs), np.stack(pcds)
+        images.append(CameraImages(f.rgb, f.K, f.T_world_cam, f.depth, f.depth_scale, None, name))
+    return observation_inputs(images, config, workspace=workspace)
 
 
 class MetaDPPredictor:
@@ -76,18 +78,22 @@ class MetaDPPredictor:
         self.sampler = sampler
         self._lock = threading.Lock()
 
-    def __call__(
-        self, frames: dict[str, CameraFrame], request: PredictRequest
-    ) -> tuple[NDArray[np.float64], bool, float, float]:
+    def observe(self, frames: dict[str, CameraFrame]) -> Any:
+        """The frames as the model's ``Observation``: the checkpoint's preprocessing and the policy's
+        workspace normalisation, in one native call."""
         from metadp_deploy.policy.api import Observation
 
-        t0 = time.perf_counter()
-        rgb, pcd = frames_to_observation(frames, self.camera_names, self.observation)
-        obs = Observation(rgb=rgb, pcd=pcd, camera_names=self.camera_names)
-        t1 = time.perf_counter()
+        ws = self.policy.workspace
+        rgb, pcd = frames_to_observation(
+            frames, self.camera_names, self.observation, workspace=(ws.lo.numpy(), ws.hi.numpy())
+        )
+        return Observation(rgb=rgb, pcd=pcd, camera_names=self.camera_names, normalized=True)
+
+    def infer(self, observation: Any, request: PredictRequest) -> tuple[NDArray[np.float64], bool]:
+        """``(pose (7,), gripper_open)`` of the next keypose for an :meth:`observe` result."""
         with self._lock:
             kp = self.policy.predict(
-                obs,
+                observation,
                 request.ee_pose,
                 request.meta_label,
                 request.instruction,
@@ -95,12 +101,20 @@ class MetaDPPredictor:
                 seed=None if request.seed < 0 else request.seed,
                 sampler=self.sampler,
             )
-        t2 = time.perf_counter()
         pose = np.concatenate(
             [np.asarray(kp.position, np.float64), np.asarray(kp.quaternion_xyzw, np.float64)]
         )
         pose[3:] /= np.linalg.norm(pose[3:])
-        return pose, bool(kp.gripper_open), t1 - t0, t2 - t1
+        return pose, bool(kp.gripper_open)
+
+    def __call__(
+        self, frames: dict[str, CameraFrame], request: PredictRequest
+    ) -> tuple[NDArray[np.float64], bool, float, float]:
+        t0 = time.perf_counter()
+        obs = self.observe(frames)
+        t1 = time.perf_counter()
+        pose, gripper_open = self.infer(obs, request)
+        return pose, gripper_open, t1 - t0, time.perf_counter() - t1
 
 
 class ExpertPredictor:
