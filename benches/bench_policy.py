@@ -176,6 +176,93 @@ def run_fps_ab(name: str, opts: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
+def _stage_modules(model: Any) -> list[tuple[str, Any, tuple[str, ...]]]:
+    """(stage name, module, methods to time) for the per-stage breakdown. Head layers time their ``forward``
+    and their key/value projection (``project_kv``, called outside ``forward`` for cached and self-attention
+    keys)."""
+    stages: list[tuple[str, Any, tuple[str, ...]]] = [
+        ("backbone", model.scene.backbone, ("forward",)),
+        ("fpn", model.scene.fpn, ("forward",)),
+        ("language.proj", model.lang_proj, ("forward",)),
+    ]
+    stages += [(f"language.vl{i}", m, ("forward",)) for i, m in enumerate(model.vl_layers)]
+    stages += [(f"ee.attn{i}", m, ("forward",)) for i, m in enumerate(model.ee_attn)]
+    stages += [(f"ee.ffn{i}", m, ("forward",)) for i, m in enumerate(model.ee_ffn)]
+    stages += [("rope", model.rope, ("forward",))]
+    stages += [("head.traj_encoder", model.traj_encoder, ("forward",))]
+    stages += [("head.traj_lang", model.traj_lang, ("forward",))]
+    if model.fuse is not None:
+        stages += [("head.fuse", model.fuse, ("forward",))]
+    for group in ("cross", "self_attn", "rot_branch", "pos_branch"):
+        stages += [
+            (f"head.{group}{i}", m, ("forward", "project_kv")) for i, m in enumerate(getattr(model, group))
+        ]
+    stages += [(f"head.{n}", getattr(model, n), ("forward",)) for n in ("rot_head", "pos_head", "open_head")]
+    return stages
+
+
+def run_stages(name: str, opts: argparse.Namespace) -> dict[str, Any]:
+    """Per-stage time of one keypose (encode + DDIM/DDPM chain) at configuration ``name``: each stage's
+    summed wall time per keypose (median over ``--repeat`` keyposes, after one warm-up), FPS separately;
+    ``other`` is the rest of the keypose (glue, sampler, control module)."""
+    import functools
+    import statistics
+
+    from metadp_deploy.policy import model as model_module
+
+    device = opts.device
+    _, _, _, model, diffusion, args = _build(name, device)
+    acc: dict[str, float] = {}
+    depth = [0]
+
+    def timed(key: str, fn: Any) -> Any:
+        @functools.wraps(fn)
+        def wrapper(*a: Any, **k: Any) -> Any:
+            if depth[0]:
+                return fn(*a, **k)
+            depth[0] += 1
+            _sync(device)
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                _sync(device)
+                acc[key] = acc.get(key, 0.0) + time.perf_counter() - t0
+                depth[0] -= 1
+
+        return wrapper
+
+    for key, module, methods in _stage_modules(model):
+        for meth in methods:
+            label = key if meth == "forward" else f"{key}.{meth}"
+            setattr(module, meth, timed(label, getattr(module, meth)))
+    fps_fn = model_module.farthest_point_sample
+    model_module.farthest_point_sample = timed("fps", fps_fn)  # type: ignore[attr-defined]
+    per: dict[str, list[float]] = {}
+    totals: list[float] = []
+    try:
+        for rep in range(opts.repeat + 1):
+            acc.clear()
+            dt, _ = _chain_once(
+                model, diffusion, args, "cached", opts.stage_sampler, opts.stage_steps, device
+            )
+            if rep == 0:
+                continue
+            totals.append(dt)
+            acc["other"] = dt - sum(acc.values())
+            for key, v in acc.items():
+                per.setdefault(key, []).append(v)
+    finally:
+        model_module.farthest_point_sample = fps_fn  # type: ignore[attr-defined]
+    return {
+        "config": name,
+        "sampler": opts.stage_sampler,
+        "steps": opts.stage_steps,
+        "keypose_s": statistics.median(totals),
+        "stages_ms": {k: 1e3 * statistics.median(v) for k, v in per.items()},
+    }
+
+
 def run_one(name: str, opts: argparse.Namespace) -> dict[str, Any]:
     import torch
 
@@ -335,6 +422,14 @@ def main() -> int:
         help="only time encoding and a DDIM-10 keypose with pointproc's FPS vs the torch loop, alternating "
         "--repeat rounds in one process, on the first of --configs",
     )
+    parser.add_argument(
+        "--stages",
+        action="store_true",
+        help="only the per-stage breakdown of one keypose (backbone, FPN, FPS, language, each head layer) on "
+        "the first of --configs, medians of --repeat keyposes",
+    )
+    parser.add_argument("--stage-sampler", default="ddim", choices=("ddim", "ddpm"))
+    parser.add_argument("--stage-steps", type=int, default=10)
     parser.add_argument("--one", help=argparse.SUPPRESS)
     opts = parser.parse_args()
     if opts.fps_ab:
@@ -348,6 +443,18 @@ def main() -> int:
         if opts.json:
             with open(opts.json, "w", encoding="utf-8") as fh:
                 json.dump(ab, fh, indent=1)
+        return 0
+    if opts.stages:
+        import torch
+
+        torch.set_num_threads(int(os.environ.get("BENCH_THREADS", torch.get_num_threads())))
+        st = run_stages(opts.configs.split(",")[0], opts)
+        st["machine"] = _machine()
+        st["machine"]["load_avg_end"] = os.getloadavg()
+        sys.stdout.write(json.dumps(st, indent=1) + "\n")
+        if opts.json:
+            with open(opts.json, "w", encoding="utf-8") as fh:
+                json.dump(st, fh, indent=1)
         return 0
     if opts.one:
         sys.stdout.write(json.dumps(run_one(opts.one, opts)) + "\n")
