@@ -21,6 +21,7 @@ from typing import Any
 import pytest
 import torch
 
+from metadp_deploy.policy.attention import RotaryAttention
 from metadp_deploy.policy.batch import prepare_batch
 from metadp_deploy.policy.config import ModelConfig, preset
 from metadp_deploy.policy.diffusion import Diffusion
@@ -85,3 +86,36 @@ if __name__ == "__main__":
     FIXTURE.write_text(
         json.dumps({n: _sample_all(c) for n, c in _configs().items()}, indent=1) + "\n", encoding="utf-8"
     )
+
+
+def _plain_attention(
+    attn: RotaryAttention, query: torch.Tensor, value: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """The attention the old way: ``d`` channels per head, explicit softmax (no padding, no fused kernel)."""
+    b, n, f = query.shape
+    d = f // attn.heads
+    q = attn.q_proj(query).view(b, n, attn.heads, d).transpose(1, 2)
+    k, v = (t.view(b, -1, attn.heads, d).transpose(1, 2) for t in attn.kv_proj(value).chunk(2, dim=-1))
+    scores = (q @ k.transpose(-1, -2)) / d**0.5
+    scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
+    out = (scores.softmax(-1) @ v).transpose(1, 2).reshape(b, n, f)
+    result: torch.Tensor = attn.out_proj(out)
+    return result
+
+
+@pytest.mark.parametrize(("width", "heads"), [(120, 8), (96, 6), (30, 6), (24, 2)])
+def test_padded_heads_give_the_attention_of_d_channels(width: int, heads: int) -> None:
+    torch.manual_seed(0)
+    attn = RotaryAttention(width, heads).eval()
+    assert attn.padded_dim % 8 == 0 and attn.padded_dim - attn.head_dim < 8
+    query, value = torch.randn(2, 5, width), torch.randn(2, 9, width)
+    mask = torch.rand(2, 9) > 0.3
+    mask[:, 0] = True
+    with torch.no_grad():
+        kv = attn.project_kv(value, None)
+        assert kv[0].shape == (2, heads, 9, attn.padded_dim)
+        assert bool((kv[0][..., attn.head_dim :] == 0).all()) and bool(
+            (kv[1][..., attn.head_dim :] == 0).all()
+        )
+        got = attn(query, kv, None, mask)
+        torch.testing.assert_close(got, _plain_attention(attn, query, value, mask), atol=1e-6, rtol=1e-5)

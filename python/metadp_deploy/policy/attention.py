@@ -32,6 +32,7 @@ __all__ = [
     "RotaryPositionEncoding3D",
     "apply_rotary",
     "modulate",
+    "padded_head_dim",
     "sinusoidal_embedding",
 ]
 
@@ -39,7 +40,16 @@ Rope = tuple[torch.Tensor, torch.Tensor]
 """Rotary code ``(cos, sin)``, each ``(B, N, F)``."""
 
 KV = tuple[torch.Tensor, torch.Tensor]
-"""Projected keys (rotated) and values in head layout, each ``(B, h, M, d)``."""
+"""Projected keys (rotated) and values in head layout, each ``(B, h, M, d')``: ``d' = padded_head_dim(d)``,
+the channels past ``d`` are zero."""
+
+
+def padded_head_dim(head_dim: int) -> int:
+    """``d`` rounded up to a multiple of 8. Attention runs on heads zero-padded to it: the scores and the
+    outputs are those of ``d`` channels (the padding adds exact zeros; the softmax scale stays
+    ``1/sqrt(d)``), and the CPU attention kernel is about 1.7x faster at 16 channels than at 15 (the paper's
+    width 120 / 8 heads)."""
+    return -(-head_dim // 8) * 8
 
 
 class RotaryPositionEncoding3D(nn.Module):
@@ -99,6 +109,8 @@ class RotaryAttention(nn.Module):
     def __init__(self, width: int, heads: int, dropout: float = 0.0) -> None:
         super().__init__()
         self.width, self.heads, self.dropout = width, heads, dropout
+        self.head_dim = width // heads
+        self.padded_dim = padded_head_dim(self.head_dim)
         self.q_proj = nn.Linear(width, width)
         self.kv_proj = nn.Linear(width, 2 * width)
         self.out_proj = nn.Linear(width, width)
@@ -108,7 +120,11 @@ class RotaryAttention(nn.Module):
         nn.init.zeros_(self.out_proj.bias)
 
     def _split(self, x: torch.Tensor) -> torch.Tensor:
-        return x.reshape(*x.shape[:-1], self.heads, -1).transpose(1, 2)  # (B, h, N, d)
+        """``(B, N, F)`` → ``(B, h, N, d')``, zero-padded from ``d`` to ``d'`` channels per head."""
+        x = x.reshape(*x.shape[:-1], self.heads, self.head_dim)
+        if self.padded_dim != self.head_dim:
+            x = F.pad(x, (0, self.padded_dim - self.head_dim))
+        return x.transpose(1, 2)
 
     def project_kv(self, value: torch.Tensor, rope: Rope | None) -> KV:
         """Keys (rotated) and values of ``value (B, M, F)`` in head layout."""
@@ -130,7 +146,11 @@ class RotaryAttention(nn.Module):
             q = apply_rotary(q, query_rope)
         mask = None if key_mask is None else key_mask[:, None, None, :]
         drop = self.dropout if self.training else 0.0
-        out = F.scaled_dot_product_attention(self._split(q), kv[0], kv[1], attn_mask=mask, dropout_p=drop)
+        out = F.scaled_dot_product_attention(
+            self._split(q), kv[0], kv[1], attn_mask=mask, dropout_p=drop, scale=self.head_dim**-0.5
+        )
+        if self.padded_dim != self.head_dim:
+            out = out[..., : self.head_dim]
         result: torch.Tensor = self.out_proj(out.transpose(1, 2).flatten(-2))
         return result
 
