@@ -119,3 +119,17 @@ def test_padded_heads_give_the_attention_of_d_channels(width: int, heads: int) -
         )
         got = attn(query, kv, None, mask)
         torch.testing.assert_close(got, _plain_attention(attn, query, value, mask), atol=1e-6, rtol=1e-5)
+
+
+def test_backbone_bottom_level_drops_only_the_lower_levels() -> None:
+    """The scene encoder asks only for the levels its pyramid uses; those are the same tensors as before."""
+    cfg = preset("tiny").model
+    torch.manual_seed(0)
+    model = MetaDPModel(cfg).eval()
+    images = torch.rand(2, 3, 32, 32)
+    with torch.inference_mode():
+        full = model.scene.backbone(images, "res4")
+        part = model.scene.backbone(images, "res4", "res3")
+    assert sorted(full) == ["res1", "res2", "res3", "res4"] and sorted(part) == ["res3", "res4"]
+    for level in part:
+        assert torch.equal(part[level], full[level])

@@ -66,11 +66,16 @@ class Backbone(nn.Module, abc.ABC):
         return (rgb - mean) / std
 
     @abc.abstractmethod
-    def features(self, x: torch.Tensor, top_level: str) -> dict[str, torch.Tensor]:
-        """Feature maps by level name (``"res1"`` …), computed up to ``top_level`` only."""
+    def features(
+        self, x: torch.Tensor, top_level: str, bottom_level: str = "res1"
+    ) -> dict[str, torch.Tensor]:
+        """Feature maps by level name (``"res1"`` …), computed up to ``top_level`` only; levels below
+        ``bottom_level`` are not returned (nor kept alive while the higher ones are computed)."""
 
-    def forward(self, rgb: torch.Tensor, top_level: str = "res5") -> dict[str, torch.Tensor]:
-        return self.features(self.normalize(rgb), top_level)
+    def forward(
+        self, rgb: torch.Tensor, top_level: str = "res5", bottom_level: str = "res1"
+    ) -> dict[str, torch.Tensor]:
+        return self.features(self.normalize(rgb), top_level, bottom_level)
 
     def truncate(self, top_level: str) -> None:
         """Drop the stages above ``top_level`` (never computed; unused parameters would break DDP)."""
@@ -86,15 +91,19 @@ class Backbone(nn.Module, abc.ABC):
 
 
 def _run_layers(
-    net: nn.Module, x: torch.Tensor, out: dict[str, torch.Tensor], top_level: str
+    net: nn.Module, x: torch.Tensor, out: dict[str, torch.Tensor], top_level: str, bottom_level: str
 ) -> dict[str, torch.Tensor]:
-    """Run ``layer1``.. of a ResNet up to ``top_level`` (res2 = layer1, ..., res5 = layer4)."""
+    """Run ``layer1``.. of a ResNet up to ``top_level`` (res2 = layer1, ..., res5 = layer4), keeping the
+    levels from ``bottom_level`` up."""
+    bottom = LEVELS.index(bottom_level)
     for i in range(2, LEVELS.index(top_level) + 2):
         layer = getattr(net, f"layer{i - 1}", None)
         if layer is None:
             raise ValueError(f"the backbone was truncated below {top_level}")
         x = layer(x)
         out[f"res{i}"] = x
+        for level in LEVELS[:bottom]:
+            out.pop(level, None)
     return out
 
 
@@ -126,11 +135,13 @@ class _ClipBottleneck(nn.Module):
             )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = F.relu(self.bn1(self.conv1(x)))
-        out = F.relu(self.bn2(self.conv2(out)))
+        # ReLU and the residual sum in place: the same values, fewer live activations (the trunk is frozen,
+        # so no gradient needs the tensors overwritten)
+        out = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        out = F.relu(self.bn2(self.conv2(out)), inplace=True)
         out = self.bn3(self.conv3(self.avgpool(out)))
-        identity = x if self.downsample is None else self.downsample(x)
-        return F.relu(out + identity)
+        out += x if self.downsample is None else self.downsample(x)
+        return F.relu(out, inplace=True)
 
 
 class ClipResNet(Backbone):
@@ -159,12 +170,14 @@ class ClipResNet(Backbone):
         mods += [_ClipBottleneck(self._inplanes, planes) for _ in range(1, blocks)]
         return nn.Sequential(*mods)
 
-    def features(self, x: torch.Tensor, top_level: str) -> dict[str, torch.Tensor]:
-        x = F.relu(self.bn1(self.conv1(x)))
-        x = F.relu(self.bn2(self.conv2(x)))
-        out = {"res1": F.relu(self.bn3(self.conv3(x)))}
+    def features(
+        self, x: torch.Tensor, top_level: str, bottom_level: str = "res1"
+    ) -> dict[str, torch.Tensor]:
+        x = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        x = F.relu(self.bn2(self.conv2(x)), inplace=True)
+        out = {"res1": F.relu(self.bn3(self.conv3(x)), inplace=True)}
         x = self.avgpool(out["res1"])
-        return _run_layers(self, x, out, top_level)
+        return _run_layers(self, x, out, top_level, bottom_level)
 
 
 # ---- torchvision-layout ResNet ------------------------------------------------------------------------
@@ -253,10 +266,12 @@ class TorchvisionResNet(Backbone):
         mods += [block(self._inplanes, planes) for _ in range(1, blocks)]
         return nn.Sequential(*mods)
 
-    def features(self, x: torch.Tensor, top_level: str) -> dict[str, torch.Tensor]:
+    def features(
+        self, x: torch.Tensor, top_level: str, bottom_level: str = "res1"
+    ) -> dict[str, torch.Tensor]:
         out = {"res1": F.relu(self.bn1(self.conv1(x)))}
         x = self.maxpool(out["res1"])
-        return _run_layers(self, x, out, top_level)
+        return _run_layers(self, x, out, top_level, bottom_level)
 
 
 # ---- small CNN ------------------------------------------------------------------------------------
@@ -297,7 +312,9 @@ class SmallCNN(Backbone):
     def _drop_stage(self, level: int) -> None:
         self.stages = nn.ModuleList(list(self.stages)[: level - 1])
 
-    def features(self, x: torch.Tensor, top_level: str) -> dict[str, torch.Tensor]:
+    def features(
+        self, x: torch.Tensor, top_level: str, bottom_level: str = "res1"
+    ) -> dict[str, torch.Tensor]:
         out = {}
         if len(self.stages) < LEVELS.index(top_level) + 1:
             raise ValueError(f"the backbone was truncated below {top_level}")
@@ -305,7 +322,8 @@ class SmallCNN(Backbone):
             if LEVELS.index(top_level) + 1 < i:
                 break
             x = stage(x)
-            out[f"res{i}"] = x
+            if i > LEVELS.index(bottom_level):
+                out[f"res{i}"] = x
         return out
 
 

@@ -95,9 +95,9 @@ class SceneEncoder(nn.Module):
         images = rgb.flatten(0, 1)
         if self.frozen:
             with torch.no_grad():
-                pyramid = self.backbone(images, self.top_level)
+                pyramid = self.backbone(images, self.top_level, self.levels[0])
         else:
-            pyramid = self.backbone(images, self.top_level)
+            pyramid = self.backbone(images, self.top_level, self.levels[0])
         fmap = self.fpn([pyramid[level] for level in self.levels])  # (B·ncam, F, h, w)
         h, w = fmap.shape[-2:]
         pos, valid = lift_points(pcd.flatten(0, 1).to(fmap.dtype), (h, w))
