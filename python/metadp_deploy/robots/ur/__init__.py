@@ -7,7 +7,8 @@ from metadp_deploy.robots.ur.dashboard import DashboardClient, DashboardError
 from metadp_deploy.robots.ur.primary import PrimaryClient
 from metadp_deploy.robots.ur.realtime import FrameError, FrameSplitter, RealtimeState, parse_realtime_frame
 from metadp_deploy.robots.ur.robotiq import RobotiqError, RobotiqGripper
-from metadp_deploy.robots.ur.ur3 import UR3, ServoLog, UR3Config
+from metadp_deploy.robots.ur.servo_stream import ServoLog, ServoStream
+from metadp_deploy.robots.ur.ur3 import UR3, UR3Config
 
 __all__ = [
     "UR3",
@@ -20,6 +21,7 @@ __all__ = [
     "RobotiqError",
     "RobotiqGripper",
     "ServoLog",
+    "ServoStream",
     "UR3Config",
     "parse_realtime_frame",
 ]

@@ -40,17 +40,13 @@ The gripper poller retries and reconnects; while it cannot read the gripper the 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import dataclasses
 import logging
-import math
 import os
-import select
 import socket
 import sys
 import threading
 import time
-from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -82,7 +78,6 @@ from metadp_deploy.robots.ur.constants import (
     UR3_JOINT_UPPER,
     UR3_VELOCITY_LIMITS,
     ControlMode,
-    FreedriveAction,
     ProgramState,
     RobotMode,
 )
@@ -94,9 +89,10 @@ from metadp_deploy.robots.ur.realtime import (
     RealtimeState,
     expected_frame_length,
 )
-from metadp_deploy.robots.ur.reverse import ReverseInterfaceError, ReverseInterfaceServer, pack_message
+from metadp_deploy.robots.ur.reverse import ReverseInterfaceError, ReverseInterfaceServer
 from metadp_deploy.robots.ur.robotiq import RobotiqGripper
-from metadp_deploy.robots.ur.script import ControlProgramConfig, clamp_read_timeout_ms, render_control_program
+from metadp_deploy.robots.ur.script import ControlProgramConfig, render_control_program
+from metadp_deploy.robots.ur.servo_stream import ServoCallback, ServoLog, ServoStream
 
 logger = logging.getLogger(__name__)
 
@@ -210,50 +206,6 @@ class UR3Config:
             raise ValueError("connect_timeout and program_connect_timeout must be > 0 s")
 
 
-class ServoLog:
-    """Per-cycle timing of the servo thread, in a ring of ``capacity`` entries (host monotonic seconds).
-
-    Columns: ``recv`` (frame received), ``send`` (setpoint sent, nan if none), ``frame_time`` (the frame's
-    ``test_value``: the emulator's send time; 0 on a real controller), ``batch`` (frames that arrived
-    together:
-    > 1 means the thread woke late and skipped periods), ``latency`` (for the first send of a new target: send
-    time minus the :meth:`UR3.servo_joints` call, else nan).
-    """
-
-    COLUMNS = ("recv", "send", "frame_time", "batch", "latency")
-
-    def __init__(self, capacity: int = 1 << 16) -> None:
-        if capacity < 1:
-            raise ValueError(f"ServoLog capacity: expected >= 1, got {capacity}")
-        self.capacity = capacity
-        self._data = np.full((capacity, len(self.COLUMNS)), np.nan)
-        self._n = 0
-
-    def record(self, recv: float, send: float, frame_time: float, batch: int, latency: float) -> None:
-        row = self._data[self._n % self.capacity]
-        row[0], row[1], row[2], row[3], row[4] = recv, send, frame_time, batch, latency
-        self._n += 1
-
-    def clear(self) -> None:
-        self._n = 0
-
-    def arrays(self) -> dict[str, NDArray[np.float64]]:
-        """The recorded cycles in order, one ``(n,)`` array per column."""
-        n = min(self._n, self.capacity)
-        start = self._n % self.capacity if self._n > self.capacity else 0
-        rows = np.roll(self._data[:n], -start, axis=0) if start else self._data[:n].copy()
-        return {c: rows[:, i] for i, c in enumerate(self.COLUMNS)}
-
-
-def _set_timer_slack(ns: int) -> None:
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0)  # PR_SET_TIMERSLACK
-    except (OSError, AttributeError):
-        logger.debug("timer slack: prctl not available")
-
-
-ServoCallback = Callable[[RobotState], NDArray[np.float64] | None]
 #: Marker: the program ended on its own; the reason is read from the controller's messages when asked for.
 _ENDED_BY_ITSELF = "\x00ended"
 
@@ -277,36 +229,49 @@ class UR3(Robot):
         self.secondary: PrimaryClient | None = None
         self.dashboard: DashboardClient | None = None
         self.gripper: RobotiqGripper | None = None
-        self.reverse: ReverseInterfaceServer | None = None
-        self.servo_log = ServoLog()
+        self._reverse: ReverseInterfaceServer | None = None
         self._rt: socket.socket | None = None
-        self._splitter = FrameSplitter()
         self._cond = threading.Condition()
         self._state: RobotState | None = None
         self._rt_state: RealtimeState | None = None
         self._frames = 0
         self._link_error: str | None = None
         self._running = False
-        self._thread: threading.Thread | None = None
         self._gripper_thread: threading.Thread | None = None
         self._gripper_state = GripperState(width=float("nan"), is_open=True)
         self._gripper_open_cmd = True
-        # command shared with the servo thread (guarded by _cond)
-        self._mode = ControlMode.IDLE
-        self._values: tuple[float, ...] = (0.0,) * 6
-        self._target_time = math.nan
-        self._target_sent = True
-        self._speed_deadline = math.inf  # SPEEDJ: monotonic time after which zero speed is sent
         self.gripper_errors = 0
-        self._last_target: NDArray[np.float64] | None = None
-        # the last servoj target actually sent: what the controller compares the next one against
-        self._sent_target: NDArray[np.float64] | None = None
-        self._freedrive_action = FreedriveAction.NOOP
-        self._callback: ServoCallback | None = None
+        # the setpoint slot and the thread that streams it (the slot is guarded by _cond)
+        self._stream = ServoStream(
+            self,
+            self._cond,
+            read_timeout_ms=self.config.read_timeout_ms,
+            spin_s=self.config.spin_s,
+            realtime_priority=self.config.realtime_priority,
+            timer_slack_ns=self.config.timer_slack_ns,
+        )
         self._program_active = False
         self._program_end_reason = ""
         self._stopped_by_user = False
         self._texts_at_start = 0
+
+    @property
+    def servo_log(self) -> ServoLog:
+        """The servo stream's per-cycle timing log (assign a new one to resize it)."""
+        return self._stream.log
+
+    @servo_log.setter
+    def servo_log(self, log: ServoLog) -> None:
+        self._stream.log = log
+
+    @property
+    def reverse(self) -> ReverseInterfaceServer | None:
+        """The reverse-interface server the control program connects back to (None when not connected)."""
+        return self._reverse
+
+    @reverse.setter
+    def reverse(self, server: ReverseInterfaceServer | None) -> None:
+        self._reverse = server
 
     # ---- limits ---------------------------------------------------------------------------------------
     @property
@@ -361,7 +326,6 @@ class UR3(Robot):
             else:
                 self.period, self.control_rate_hz = CB3_PERIOD, 125.0
             expected = expected_frame_length(version.version)
-            self._splitter = FrameSplitter(frozenset(FRAME_LENGTHS))
             self.primary = PrimaryClient(
                 cfg.host, cfg.primary_port, timeout=cfg.connect_timeout, thread_priority=helper_prio
             )
@@ -379,8 +343,7 @@ class UR3(Robot):
             reverse_host = cfg.reverse_host or rt.getsockname()[0]
             self.reverse = ReverseInterfaceServer(reverse_host, cfg.reverse_port)
             self._running = True
-            self._thread = threading.Thread(target=self._servo_loop, name="ur3-servo", daemon=True)
-            self._thread.start()
+            self._stream.start(rt, FrameSplitter(frozenset(FRAME_LENGTHS)))
             first = self.wait_state(timeout=cfg.connect_timeout)
             rt_state = self._rt_state
             if rt_state is not None and rt_state.length != expected:
@@ -416,13 +379,13 @@ class UR3(Robot):
     def disconnect(self) -> None:
         """Stop the control program (the arm brakes), stop the threads and close every connection."""
         if self._program_active and self.reverse is not None and self.reverse.connected:
-            with self._cond:
-                self._mode = ControlMode.STOPPED
+            self._stream.stop_program()
             time.sleep(3 * self.period)  # let the servo thread deliver the STOPPED message
         self._teardown()
 
     def _teardown(self) -> None:
         self._running = False
+        self._stream.stop()
         with self._cond:
             self._cond.notify_all()
         rt, self._rt = self._rt, None
@@ -430,10 +393,11 @@ class UR3(Robot):
             with contextlib.suppress(OSError):
                 rt.shutdown(socket.SHUT_RDWR)
             rt.close()
-        for t in (self._thread, self._gripper_thread):
-            if t is not None and t is not threading.current_thread():
-                t.join(timeout=2.0)
-        self._thread = self._gripper_thread = None
+        self._stream.join(timeout=2.0)
+        t = self._gripper_thread
+        if t is not None and t is not threading.current_thread():
+            t.join(timeout=2.0)
+        self._gripper_thread = None
         for closer in (self.reverse, self.gripper, self.dashboard, self.primary, self.secondary):
             if closer is not None:
                 closer.close()
@@ -514,14 +478,7 @@ class UR3(Robot):
         with self._cond:
             # Every stored setpoint and hold target restarts from the measured joints.
             self._program_active = False
-            self._mode = ControlMode.IDLE
-            self._values = tuple(float(v) for v in q_now)
-            self._target_sent = True
-            self._speed_deadline = math.inf
-            self._last_target = q_now.copy()
-            self._sent_target = None
-            self._freedrive_action = FreedriveAction.NOOP
-            self._callback = None
+            self._stream.reset(q_now)
         logger.info("%s: starting the control program from q=%s", self, np.round(q_now, 4).tolist())
         self._texts_at_start = self.primary.text_count
         self.secondary.send_script(program)
@@ -637,15 +594,15 @@ class UR3(Robot):
     def sent_target(self) -> NDArray[np.float64] | None:
         """``(6,)`` rad: the last servoj target sent to the controller (None before the first, or after a
         stop or speedj, when the controller's next servoj starts from the measured joints)."""
-        with self._cond:
-            return None if self._sent_target is None else self._sent_target.copy()
+        return self._stream.sent_target
 
     @property
     def realtime_state(self) -> RealtimeState | None:
         """The last parsed realtime frame (all controller fields)."""
         return self._rt_state
 
-    def _make_state(self, rt: RealtimeState, t: float) -> RobotState:
+    def make_state(self, rt: RealtimeState, t: float) -> RobotState:
+        """The robot state of a parsed frame received at monotonic time ``t``."""
         safety = rt.safety_mode
         return RobotState(
             timestamp=t,
@@ -662,132 +619,32 @@ class UR3(Robot):
             speed_scaling=float(rt.speed_scaling),
         )
 
-    # ---- servo thread -----------------------------------------------------------------------------------
-    def _servo_loop(self) -> None:
-        cfg = self.config
-        if cfg.timer_slack_ns is not None:
-            _set_timer_slack(cfg.timer_slack_ns)
-        if cfg.realtime_priority is not None:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.realtime_priority))
-            except (OSError, AttributeError) as exc:
-                logger.warning(
-                    "%s: SCHED_FIFO %d refused (%s); running with normal priority",
-                    self,
-                    cfg.realtime_priority,
-                    exc,
-                )
-        rt = self._rt
-        if rt is None:
-            return
-        poller = select.poll()
-        poller.register(rt.fileno(), select.POLLIN)
-        expected_next = 0.0
-        try:
-            while self._running:
-                if cfg.spin_s > 0 and expected_next > 0:
-                    wake = expected_next - cfg.spin_s
-                    now = time.monotonic()
-                    if wake > now:
-                        time.sleep(wake - now)
-                    spin_until = expected_next + self.period
-                    while time.monotonic() < spin_until and not poller.poll(0):
-                        pass
-                events = poller.poll(max(1, int(self.stale_timeout * 1000)))
-                if not self._running:
-                    return
-                if not events:
-                    continue  # stale: read_state/wait_state report it
-                data = rt.recv(65536)
-                if not data:
-                    raise ConnectionError("realtime connection closed by the controller")
-                t_recv = time.monotonic()
-                states = self._splitter.feed(data)
-                if not states:
-                    continue
-                rt_state = states[-1]
-                expected_next = t_recv + self.period
-                state = self._make_state(rt_state, t_recv)
-                t_send, latency = self._send_setpoint(state, rt_state, len(states))
-                self.servo_log.record(t_recv, t_send, rt_state.test_value, len(states), latency)
-        except (OSError, ConnectionError) as exc:
-            reason = str(exc) or type(exc).__name__
-            logger.error("%s: link lost: %s", self, reason)
-            with self._cond:
-                self._link_error = reason
-                self._program_active = False
-                self._cond.notify_all()
-            if self.reverse is not None:
-                self.reverse.drop()  # send nothing further
-
-    def _publish(self, state: RobotState, rt_state: RealtimeState, frames: int) -> None:
+    # ---- servo stream host (called from the servo thread) ----------------------------------------------
+    def publish(self, state: RobotState, rt_state: RealtimeState, frames: int) -> None:
         """Make a received frame visible to read_state()/wait_state() (call holding ``self._cond``)."""
         self._rt_state = rt_state
         self._state = state
         self._frames += frames
         self._cond.notify_all()
 
-    def _send_setpoint(self, state: RobotState, rt_state: RealtimeState, frames: int) -> tuple[float, float]:
-        """Send this cycle's message and publish the frame (called in the servo thread).
-
-        The target for this frame is picked up and the frame published to the waiters of wait_state() under
-        one lock: a target stored in reply to the frame therefore always goes out with a later frame. (Waking
-        the waiters first let a fast reply overtake the target about to be sent, which was then never sent;
-        the next step implied a jump of two periods and was refused as too fast.)
-
-        Returns:
-            ``(send time, new-target latency)``, NaN when nothing was sent.
-        """
-        reverse = self.reverse
-        if not self._program_active or reverse is None:
-            with self._cond:
-                self._publish(state, rt_state, frames)
-            return math.nan, math.nan
-        if reverse.poll_closed():
-            with self._cond:
-                self._publish(state, rt_state, frames)
-            self._on_program_ended()
-            return math.nan, math.nan
-        callback = self._callback
-        if callback is not None:
-            try:
-                q = callback(state)
-                if q is not None:
-                    self._store_target(q, time.monotonic())
-            except Exception:
-                logger.exception("%s: servo callback failed; holding the last target and removing it", self)
-                self._callback = None
+    def link_lost(self, reason: str) -> None:
+        """The realtime connection failed: commands raise DeviceNotConnectedError, nothing further is sent."""
+        logger.error("%s: link lost: %s", self, reason)
         with self._cond:
-            mode = self._mode
-            values = self._values
-            fresh = not self._target_sent
-            t_target = self._target_time
-            self._target_sent = True
-            if mode == ControlMode.FREEDRIVE:
-                values = (float(self._freedrive_action), 0.0, 0.0, 0.0, 0.0, 0.0)
-                self._freedrive_action = FreedriveAction.NOOP
-            elif mode == ControlMode.SERVOJ:
-                self._sent_target = np.array(values)
-            elif mode == ControlMode.SPEEDJ:
-                self._sent_target = None  # the controller leaves servo mode: the next servoj starts from q
-                if time.monotonic() > self._speed_deadline:
-                    values = (0.0,) * 6  # the deadline passed without a new command: decelerate to rest
-            self._publish(state, rt_state, frames)
-        timeout = clamp_read_timeout_ms(self.config.read_timeout_ms, self.period)
-        try:
-            msg = pack_message(timeout, values, mode, scaled=mode != ControlMode.FREEDRIVE)
-            reverse.send(msg)
-        except ReverseInterfaceError:
-            self._on_program_ended()
-            return math.nan, math.nan
-        t_send = time.monotonic()
-        if mode == ControlMode.STOPPED:
-            with self._cond:
-                self._program_active = False
-                self._program_end_reason = "stopped by the host"
-        return t_send, (t_send - t_target) if fresh else math.nan
+            self._link_error = reason
+            self._program_active = False
+            self._cond.notify_all()
+        if self.reverse is not None:
+            self.reverse.drop()  # send nothing further
 
-    def _on_program_ended(self) -> None:
+    def program_stopped_by_host(self) -> None:
+        """The STOPPED message went out: the program brakes and ends."""
+        with self._cond:
+            self._program_active = False
+            self._program_end_reason = "stopped by the host"
+
+    def program_ended(self) -> None:
+        """The control program closed the reverse interface (or its connection broke)."""
         with self._cond:
             was_active = self._program_active
             self._program_active = False
@@ -859,7 +716,8 @@ class UR3(Robot):
                 "recover() explicitly"
             )
 
-    def _store_target(self, q: NDArray[np.float64], t_call: float) -> None:
+    def store_target(self, q: NDArray[np.float64], t_call: float) -> None:
+        """Validate ``q`` ``(6,)`` rad and store it as the servoj target (RobotCommandError: refused)."""
         target = self.check_joint_target(q)
         if self.config.check_speed:
             # Compare with what the controller will compare with: the last target it was sent (targets stored
@@ -867,8 +725,9 @@ class UR3(Robot):
             # Before the first one (a fresh program) both the measured joints and the controller's target
             # joints count: the target must be within one period at the speed limit of each.
             refs: list[NDArray[np.float64]] = []
-            if self._sent_target is not None:
-                refs.append(self._sent_target)
+            sent = self._stream.sent_target
+            if sent is not None:
+                refs.append(sent)
             else:
                 if self._state is not None:
                     refs.append(self._state.q)
@@ -883,16 +742,7 @@ class UR3(Robot):
                         f"{self}: target implies joint {j} speed {implied[j]:.3f} rad/s over its limit "
                         f"{vmax[j]:.3f} within one {self.period * 1000:.0f} ms period; nothing sent"
                     )
-        with self._cond:
-            if self._mode == ControlMode.FREEDRIVE:
-                raise RobotCommandError(
-                    f"{self}: in freedrive; call freedrive(False) before streaming targets"
-                )
-            self._mode = ControlMode.SERVOJ
-            self._values = tuple(float(v) for v in target)
-            self._target_time = t_call
-            self._target_sent = False
-            self._last_target = target
+        self._stream.servoj(target, t_call, str(self))
 
     def servo_joints(self, q: NDArray[np.float64]) -> None:
         """Set the joint setpoint ``(6,)`` rad that the servo thread streams from the next frame on.
@@ -904,7 +754,7 @@ class UR3(Robot):
         """
         t_call = time.monotonic()
         self._check_can_command()
-        self._store_target(np.asarray(q, dtype=np.float64), t_call)
+        self.store_target(np.asarray(q, dtype=np.float64), t_call)
 
     def speed_joints(self, qd: NDArray[np.float64], *, duration: float | None = None) -> None:
         """Stream joint speeds ``(6,)`` rad/s (speedj, ramped at ``speedj_acceleration``) for ``duration``
@@ -928,23 +778,12 @@ class UR3(Robot):
                 f"{self}: joint {j} speed {arr[j]:.3f} rad/s over its limit {UR3_VELOCITY_LIMITS[j]:.3f}"
             )
         self._check_can_command()
-        with self._cond:
-            if self._mode == ControlMode.FREEDRIVE:
-                raise RobotCommandError(f"{self}: in freedrive; call freedrive(False) first")
-            self._mode = ControlMode.SPEEDJ
-            self._values = tuple(float(v) for v in arr)
-            self._target_time = time.monotonic()
-            self._speed_deadline = self._target_time + dur
-            self._target_sent = False
-            self._last_target = None
+        self._stream.speedj(arr, time.monotonic(), dur, str(self))
 
     def hold(self) -> None:
         """Stop streaming new targets: the program holds the last setpoint (keepalive continues)."""
         self._check_link()
-        with self._cond:
-            if self._mode != ControlMode.FREEDRIVE:
-                self._mode = ControlMode.IDLE
-                self._last_target = None
+        self._stream.hold()
 
     def freedrive(self, on: bool) -> None:
         """Enter/leave freedrive through the control program (the operator can move the arm by hand).
@@ -953,28 +792,19 @@ class UR3(Robot):
             RobotFaultError / DeviceNotConnectedError: as for :meth:`servo_joints`.
         """
         self._check_can_command()
-        with self._cond:
-            if on:
-                self._mode = ControlMode.FREEDRIVE
-                self._freedrive_action = FreedriveAction.START
-                self._sent_target = None
-            elif self._mode == ControlMode.FREEDRIVE:
-                self._freedrive_action = FreedriveAction.STOP
-                self._last_target = None
+        self._stream.freedrive(on)
         if not on:
             # deliver the STOP action, then idle
             deadline = time.monotonic() + 20 * self.period
             while time.monotonic() < deadline:
-                with self._cond:
-                    if self._freedrive_action == FreedriveAction.NOOP:
-                        self._mode = ControlMode.IDLE
-                        break
+                if self._stream.end_freedrive():
+                    break
                 time.sleep(self.period / 2)
 
     @property
     def in_freedrive(self) -> bool:
         """Freedrive was requested and not ended."""
-        return self._mode == ControlMode.FREEDRIVE
+        return self._stream.mode == ControlMode.FREEDRIVE
 
     def set_servo_callback(self, callback: ServoCallback | None) -> None:
         """Run ``callback(state) -> q or None`` in the servo thread on every frame (None removes it).
@@ -986,7 +816,7 @@ class UR3(Robot):
         """
         if callback is not None and not callable(callback):
             raise TypeError(f"servo callback must be callable, got {type(callback).__name__}")
-        self._callback = callback
+        self._stream.set_callback(callback)
 
     def set_gripper(self, open_: bool, *, width: float | None = None, force: float | None = None) -> None:
         """Open/close the Robotiq (non-blocking). ``width`` in metres (0 … 0.085), ``force`` in newtons (20 …
@@ -1020,15 +850,13 @@ class UR3(Robot):
                 a = self.config.stop_acceleration
                 self.secondary.send_script(f"def metadp_stop():\n  stopj({a:.3f})\nend\n")
             return
-        with self._cond:
-            self._mode = ControlMode.STOPPED
+        self._stream.stop_program()
         deadline = time.monotonic() + 1.0
         while self._program_active and time.monotonic() < deadline:
             time.sleep(self.period)
         with self._cond:
             self._stopped_by_user = True
-            self._mode = ControlMode.IDLE
-            self._last_target = None
+            self._stream.idle()
 
     def recover(self, *, unlock: bool = False) -> None:
         """Make the arm commandable again (an explicit call only): with ``unlock``, clear a protective stop
