@@ -15,5 +15,7 @@ pub mod voxel;
 
 #[cfg(feature = "python")]
 mod py;
+#[cfg(feature = "python")]
+mod py_servo;
 
 pub use error::{Error, Result};

@@ -409,6 +409,7 @@ fn _pointproc(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(set_buffer_reuse, m)?)?;
     m.add_function(wrap_pyfunction!(buffer_reuse, m)?)?;
     m.add_function(wrap_pyfunction!(set_max_kernel, m)?)?;
+    crate::py_servo::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

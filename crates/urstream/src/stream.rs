@@ -138,7 +138,7 @@ type SharedLock = Arc<(Mutex<Shared>, Condvar)>;
 pub struct Stream {
     shared: SharedLock,
     stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<()>>,
+    thread: Mutex<Option<JoinHandle<()>>>,
     cfg: Config,
 }
 
@@ -222,7 +222,7 @@ impl Stream {
         Ok(Stream {
             shared,
             stop,
-            thread: Some(thread),
+            thread: Mutex::new(Some(thread)),
             cfg,
         })
     }
@@ -238,7 +238,7 @@ impl Stream {
     }
 
     /// Wait up to `timeout` for the thread to end; true if it did.
-    pub fn join(&mut self, timeout: Duration) -> bool {
+    pub fn join(&self, timeout: Duration) -> bool {
         let (m, cv) = &*self.shared;
         let g = m.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let (g, _) = cv
@@ -247,7 +247,12 @@ impl Stream {
         let ended = g.ended;
         drop(g);
         if ended {
-            if let Some(t) = self.thread.take() {
+            let handle = self
+                .thread
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .take();
+            if let Some(t) = handle {
                 let _ = t.join();
             }
         }

@@ -79,6 +79,11 @@ class ReverseInterfaceServer:
         """The program is connected (as far as the last send/poll knows)."""
         return self._conn is not None
 
+    def fileno(self) -> int:
+        """The descriptor of the program's connection (-1 when none is connected)."""
+        conn = self._conn
+        return -1 if conn is None else conn.fileno()
+
     def accept(self, timeout: float) -> None:
         """Wait up to ``timeout`` s for the program to connect; replaces an older connection.
 

@@ -15,6 +15,7 @@ The robot side of the contract is :class:`ServoHost`.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import logging
 import math
 import os
@@ -36,9 +37,103 @@ from metadp_deploy.robots.ur.script import clamp_read_timeout_ms
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ServoCallback", "ServoHost", "ServoLog", "ServoStream", "set_timer_slack"]
+__all__ = [
+    "ServoCallback",
+    "ServoHost",
+    "ServoLimits",
+    "ServoLog",
+    "ServoStream",
+    "sample_trajectory",
+    "set_timer_slack",
+]
 
 ServoCallback = Callable[[RobotState], NDArray[np.float64] | None]
+
+
+@dataclasses.dataclass(frozen=True)
+class ServoLimits:
+    """What every servoj setpoint of a stream is checked against: joint limits ``lower``/``upper`` ``(6,)``
+    rad and the largest joint step per control period ``max_step`` ``(6,)`` rad (``inf``: unchecked)."""
+
+    lower: NDArray[np.float64]
+    upper: NDArray[np.float64]
+    max_step: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        for name in ("lower", "upper", "max_step"):
+            v = np.asarray(getattr(self, name), dtype=np.float64)
+            if v.shape != (6,):
+                raise ValueError(f"servo limits: {name} must have shape (6,), got {v.shape}")
+            object.__setattr__(self, name, v)
+        if not (np.all(np.isfinite(self.lower)) and np.all(np.isfinite(self.upper))):
+            raise ValueError("servo limits: joint limits must be finite")
+        if np.any(self.lower >= self.upper):
+            raise ValueError("servo limits: every lower joint limit must be below its upper one")
+        if not np.all(self.max_step > 0):
+            raise ValueError(f"servo limits: max_step must be > 0 rad, got {self.max_step.tolist()}")
+
+    def check_step(self, start: NDArray[np.float64], to: NDArray[np.float64], what: str) -> None:
+        """Raise ValueError if ``to`` is more than one step from ``start`` on a joint."""
+        d = np.abs(to - start)
+        bad = np.nonzero(d > self.max_step * (1.0 + 1e-9))[0]
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"{what}: joint {j} steps {d[j]:.6f} rad in one period, "
+                f"over its limit {self.max_step[j]:.6f} rad"
+            )
+
+
+def sample_trajectory(
+    times: NDArray[np.float64], q: NDArray[np.float64], period: float, limits: ServoLimits
+) -> NDArray[np.float64]:
+    """The setpoints ``(m, 6)`` rad of a joint path sampled at the control period, every one checked.
+
+    The path is ``times`` ``(n,)`` s from its start (``times[0] == 0``, strictly increasing) and ``q``
+    ``(n, 6)`` rad. Setpoint ``k`` is the linear interpolation at ``min((k + 1) * period, T)`` with
+    ``m = ceil(T / period)`` (one setpoint for a one-point path), so the last one is ``q[-1]``. The native
+    stream (crate ``urstream``, ``trajectory::sample``) samples by the same rule.
+
+    Raises:
+        ValueError: wrong shapes, NaN, times not starting at 0 or not increasing, a point outside the joint
+            limits, or a step between setpoints over ``limits.max_step``.
+    """
+    t = np.asarray(times, dtype=np.float64)
+    path = np.asarray(q, dtype=np.float64)
+    if not (math.isfinite(period) and period > 0):
+        raise ValueError(f"trajectory: period must be > 0 s, got {period}")
+    if t.ndim != 1 or t.size == 0:
+        raise ValueError(f"trajectory: times must be a non-empty (n,) array, got shape {t.shape}")
+    if path.shape != (t.size, 6):
+        raise ValueError(f"trajectory: q must have shape ({t.size}, 6), got {path.shape}")
+    if t[0] != 0.0:
+        raise ValueError(f"trajectory: times[0] must be 0 s, got {t[0]}")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
+        raise ValueError("trajectory: times must be finite and strictly increasing")
+    bad_rows = np.nonzero(~np.all(np.isfinite(path), axis=1))[0]
+    if bad_rows.size:
+        raise ValueError(f"trajectory point {int(bad_rows[0])}: not finite ({path[bad_rows[0]].tolist()})")
+    outside = np.nonzero(np.any((path < limits.lower) | (path > limits.upper), axis=1))[0]
+    if outside.size:
+        i = int(outside[0])
+        raise ValueError(f"trajectory point {i}: {path[i].round(6).tolist()} is outside the joint limits")
+    total = float(t[-1])
+    m = 1 if t.size == 1 else max(1, math.ceil(total / period - 1e-9))
+    if t.size == 1:
+        out = path[:1].copy()
+    else:
+        ts = np.minimum(np.arange(1, m + 1) * period, total)
+        out = np.stack([np.interp(ts, t, path[:, j]) for j in range(6)], axis=1)
+    steps = np.abs(np.diff(np.vstack([path[:1], out]), axis=0))
+    over = np.nonzero(np.any(steps > limits.max_step * (1.0 + 1e-9), axis=1))[0]
+    if over.size:
+        k = int(over[0])
+        j = int(np.argmax(steps[k] / limits.max_step))
+        raise ValueError(
+            f"trajectory setpoint {k}: joint {j} steps {steps[k, j]:.6f} rad in one period, over its limit "
+            f"{limits.max_step[j]:.6f} rad"
+        )
+    return out
 
 
 class ServoLog:
@@ -178,6 +273,9 @@ class ServoStream:
         self._sent_target: NDArray[np.float64] | None = None
         self._freedrive_action = FreedriveAction.NOOP
         self._callback: ServoCallback | None = None
+        # a sampled trajectory (m, 6) and the index of its next setpoint (guarded by cond)
+        self._traj: NDArray[np.float64] | None = None
+        self._traj_next = 0
 
     # ---- thread -----------------------------------------------------------------------------------------
     def start(self, rt: socket.socket, splitter: FrameSplitter, name: str = "ur3-servo") -> None:
@@ -224,6 +322,7 @@ class ServoStream:
             self._sent_target = None
             self._freedrive_action = FreedriveAction.NOOP
             self._callback = None
+            self._traj = None
 
     def servoj(self, target: NDArray[np.float64], t_call: float, who: str) -> None:
         """Store a validated servoj target ``(6,)`` rad that came at monotonic ``t_call``."""
@@ -232,6 +331,7 @@ class ServoStream:
                 raise RobotCommandError(
                     f"{who}: in freedrive; call freedrive(False) before streaming targets"
                 )
+            self._traj = None
             self._mode = ControlMode.SERVOJ
             self._values = tuple(float(v) for v in target)
             self._target_time = t_call
@@ -242,6 +342,7 @@ class ServoStream:
         with self.cond:
             if self._mode == ControlMode.FREEDRIVE:
                 raise RobotCommandError(f"{who}: in freedrive; call freedrive(False) first")
+            self._traj = None
             self._mode = ControlMode.SPEEDJ
             self._values = tuple(float(v) for v in qd)
             self._target_time = t_call
@@ -251,6 +352,7 @@ class ServoStream:
     def hold(self) -> None:
         """Idle (the program holds the last setpoint), unless in freedrive."""
         with self.cond:
+            self._traj = None
             if self._mode != ControlMode.FREEDRIVE:
                 self._mode = ControlMode.IDLE
 
@@ -258,6 +360,7 @@ class ServoStream:
         """Queue the freedrive START (enter freedrive) or STOP action."""
         with self.cond:
             if on:
+                self._traj = None
                 self._mode = ControlMode.FREEDRIVE
                 self._freedrive_action = FreedriveAction.START
                 self._sent_target = None
@@ -275,14 +378,68 @@ class ServoStream:
     def stop_program(self) -> None:
         """Send STOPPED from the next frame on (the program brakes and ends)."""
         with self.cond:
+            self._traj = None
             self._mode = ControlMode.STOPPED
 
     def idle(self) -> None:
         with self.cond:
+            self._traj = None
             self._mode = ControlMode.IDLE
+
+    def trajectory(
+        self,
+        times: NDArray[np.float64],
+        q: NDArray[np.float64],
+        t_call: float,
+        limits: ServoLimits,
+        q_measured: NDArray[np.float64],
+        who: str,
+    ) -> int:
+        """Stream a joint path (see :func:`sample_trajectory`) from the next frame on, one setpoint per
+        frame, then hold its last point. A late cycle delays the rest of the path by a period; no setpoint
+        is skipped. Returns the number of setpoints.
+
+        Raises:
+            RobotCommandError: the path is invalid, its first setpoint is more than one step from the
+                last target sent (or ``q_measured`` when none was), or the stream is in freedrive.
+        """
+        try:
+            setpoints = sample_trajectory(times, q, self.host.period, limits)
+        except ValueError as exc:
+            raise RobotCommandError(f"{who}: {exc}; nothing sent") from exc
+        with self.cond:
+            if self._mode == ControlMode.FREEDRIVE:
+                raise RobotCommandError(f"{who}: in freedrive; call freedrive(False) first")
+            ref = (
+                self._sent_target
+                if (self._mode == ControlMode.SERVOJ and self._sent_target is not None)
+                else None
+            )
+            try:
+                limits.check_step(
+                    q_measured if ref is None else ref, setpoints[0], "trajectory start (from the arm)"
+                )
+            except ValueError as exc:
+                raise RobotCommandError(f"{who}: {exc}; nothing sent") from exc
+            self._mode = ControlMode.SERVOJ
+            self._values = tuple(float(v) for v in setpoints[-1])
+            self._target_time = t_call
+            self._target_sent = False
+            self._traj = setpoints
+            self._traj_next = 0
+        return int(setpoints.shape[0])
+
+    @property
+    def trajectory_progress(self) -> tuple[int, int] | None:
+        """``(setpoints sent, setpoints)`` of the current trajectory, None without one."""
+        with self.cond:
+            return None if self._traj is None else (self._traj_next, int(self._traj.shape[0]))
 
     def set_callback(self, callback: ServoCallback | None) -> None:
         self._callback = callback
+
+    def attach_reverse(self, reverse: ReverseInterfaceServer) -> None:
+        """The program connected: this stream sends through ``reverse`` itself (nothing to hand over)."""
 
     # ---- the loop ---------------------------------------------------------------------------------------
     def _loop(self) -> None:
@@ -377,6 +534,10 @@ class ServoStream:
                 values = (float(self._freedrive_action), 0.0, 0.0, 0.0, 0.0, 0.0)
                 self._freedrive_action = FreedriveAction.NOOP
             elif mode == ControlMode.SERVOJ:
+                traj = self._traj
+                if traj is not None:
+                    values = tuple(float(v) for v in traj[min(self._traj_next, traj.shape[0] - 1)])
+                    self._traj_next = min(self._traj_next + 1, traj.shape[0])
                 self._sent_target = np.array(values)
             elif mode == ControlMode.SPEEDJ:
                 self._sent_target = None  # the controller leaves servo mode: the next servoj starts from q

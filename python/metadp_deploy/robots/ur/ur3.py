@@ -82,6 +82,7 @@ from metadp_deploy.robots.ur.constants import (
     RobotMode,
 )
 from metadp_deploy.robots.ur.dashboard import DashboardClient
+from metadp_deploy.robots.ur.native_stream import NativeServoStream
 from metadp_deploy.robots.ur.primary import PrimaryClient
 from metadp_deploy.robots.ur.realtime import (
     FRAME_LENGTHS,
@@ -92,11 +93,14 @@ from metadp_deploy.robots.ur.realtime import (
 from metadp_deploy.robots.ur.reverse import ReverseInterfaceError, ReverseInterfaceServer
 from metadp_deploy.robots.ur.robotiq import RobotiqGripper
 from metadp_deploy.robots.ur.script import ControlProgramConfig, render_control_program
-from metadp_deploy.robots.ur.servo_stream import ServoCallback, ServoLog, ServoStream
+from metadp_deploy.robots.ur.servo_stream import ServoCallback, ServoLimits, ServoLog, ServoStream
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["UR3", "ServoLog", "UR3Config"]
+__all__ = ["SERVO_STREAMS", "UR3", "ServoLog", "UR3Config"]
+
+#: The servo streams a UR3 can run (``UR3Config.servo_stream``).
+SERVO_STREAMS = ("python", "native")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,6 +142,11 @@ class UR3Config:
             ordinary processes (None: normal scheduling; needs CAP_SYS_NICE).
         timer_slack_ns: timer slack of the servo thread (Linux prctl), ns; None leaves it.
         connect_timeout: seconds for each connection and the first state frame.
+        servo_stream: ``"python"`` (the default: :class:`~.servo_stream.ServoStream`, a Python thread) or
+            ``"native"`` (:class:`~.native_stream.NativeServoStream`: a Rust thread that never takes the GIL;
+            no servo callback, ``spin_s`` must be 0).
+        servo_storm_late, servo_storm_window: the native stream holds and reports a missed-deadline storm
+            when ``servo_storm_late`` of the last ``servo_storm_window`` cycles were late (0: no check).
     """
 
     host: str = "127.0.0.1"
@@ -170,6 +179,9 @@ class UR3Config:
     realtime_priority: int | None = None
     timer_slack_ns: int | None = 1
     connect_timeout: float = 2.0
+    servo_stream: str = "python"
+    servo_storm_late: int = 25
+    servo_storm_window: int = 250
 
     def __post_init__(self) -> None:
         for name in ("realtime_port", "primary_port", "secondary_port", "dashboard_port", "gripper_port"):
@@ -204,6 +216,15 @@ class UR3Config:
             raise ValueError("unlock_timeout and gripper_retry_s must be > 0 s")
         if not self.connect_timeout > 0 or not self.program_connect_timeout > 0:
             raise ValueError("connect_timeout and program_connect_timeout must be > 0 s")
+        if self.servo_stream not in SERVO_STREAMS:
+            raise ValueError(f"servo_stream: expected one of {SERVO_STREAMS}, got {self.servo_stream!r}")
+        if self.servo_stream == "native" and self.spin_s != 0:
+            raise ValueError("spin_s: the native servo stream blocks on the socket; spin_s must be 0")
+        if not 0 <= self.servo_storm_late <= self.servo_storm_window:
+            raise ValueError(
+                "servo_storm_late, servo_storm_window: expected 0 <= late <= window, got "
+                f"{self.servo_storm_late} and {self.servo_storm_window}"
+            )
 
 
 #: Marker: the program ended on its own; the reason is read from the controller's messages when asked for.
@@ -242,18 +263,45 @@ class UR3(Robot):
         self._gripper_open_cmd = True
         self.gripper_errors = 0
         # the setpoint slot and the thread that streams it (the slot is guarded by _cond)
-        self._stream = ServoStream(
-            self,
-            self._cond,
-            read_timeout_ms=self.config.read_timeout_ms,
-            spin_s=self.config.spin_s,
-            realtime_priority=self.config.realtime_priority,
-            timer_slack_ns=self.config.timer_slack_ns,
-        )
+        self._stream: ServoStream | NativeServoStream = self._make_stream()
         self._program_active = False
         self._program_end_reason = ""
         self._stopped_by_user = False
         self._texts_at_start = 0
+
+    def _make_stream(self) -> ServoStream | NativeServoStream:
+        cfg = self.config
+        if cfg.servo_stream == "native":
+            return NativeServoStream(
+                self,
+                self._cond,
+                limits=self.servo_limits,
+                read_timeout_ms=cfg.read_timeout_ms,
+                realtime_priority=cfg.realtime_priority,
+                timer_slack_ns=cfg.timer_slack_ns,
+                storm_late=cfg.servo_storm_late,
+                storm_window=cfg.servo_storm_window,
+            )
+        return ServoStream(
+            self,
+            self._cond,
+            read_timeout_ms=cfg.read_timeout_ms,
+            spin_s=cfg.spin_s,
+            realtime_priority=cfg.realtime_priority,
+            timer_slack_ns=cfg.timer_slack_ns,
+        )
+
+    @property
+    def servo_stream(self) -> ServoStream | NativeServoStream:
+        """The servo stream (``UR3Config.servo_stream``)."""
+        return self._stream
+
+    @property
+    def servo_limits(self) -> ServoLimits:
+        """What every streamed servoj setpoint is checked against: the joint limits and, with
+        ``check_speed``, one period at the joint speed limits as the largest step (else unchecked)."""
+        step = UR3_VELOCITY_LIMITS * self.period if self.config.check_speed else np.full(6, np.inf)
+        return ServoLimits(UR3_JOINT_LOWER.copy(), UR3_JOINT_UPPER.copy(), step)
 
     @property
     def servo_log(self) -> ServoLog:
@@ -343,6 +391,8 @@ class UR3(Robot):
             reverse_host = cfg.reverse_host or rt.getsockname()[0]
             self.reverse = ReverseInterfaceServer(reverse_host, cfg.reverse_port)
             self._running = True
+            if isinstance(self._stream, NativeServoStream):
+                self._stream.limits = self.servo_limits  # the step limit depends on the period
             self._stream.start(rt, FrameSplitter(frozenset(FRAME_LENGTHS)))
             first = self.wait_state(timeout=cfg.connect_timeout)
             rt_state = self._rt_state
@@ -487,6 +537,7 @@ class UR3(Robot):
         except ReverseInterfaceError as exc:
             texts = self.primary.texts_since(self._texts_at_start)
             raise ConnectionError(f"{self}: {exc}; controller messages: {texts or 'none'}") from exc
+        self._stream.attach_reverse(self.reverse)
         with self._cond:
             self._program_active = True
             self._program_end_reason = ""
@@ -755,6 +806,32 @@ class UR3(Robot):
         t_call = time.monotonic()
         self._check_can_command()
         self.store_target(np.asarray(q, dtype=np.float64), t_call)
+
+    def servo_trajectory(self, times: NDArray[np.float64], q: NDArray[np.float64]) -> int:
+        """Stream a planned joint path: ``times`` ``(n,)`` s from its start (0, strictly increasing), ``q``
+        ``(n, 6)`` rad. The servo stream samples it at the control period (one setpoint per frame, see
+        :func:`~.servo_stream.sample_trajectory`), then holds its last point; a late cycle delays the rest
+        of the path by one period, no setpoint is skipped. Progress: :attr:`trajectory_progress`.
+
+        Returns:
+            The number of setpoints (the motion takes that many periods when no cycle is late).
+
+        Raises:
+            RobotCommandError: wrong shapes, NaN, a point outside the joint limits, a step between
+                setpoints over the limit (:attr:`servo_limits`), or a start more than one step from the
+                arm's setpoint; nothing sent.
+            RobotFaultError / DeviceNotConnectedError: as for :meth:`servo_joints`.
+        """
+        t_call = time.monotonic()
+        self._check_can_command()
+        st = self.read_state()
+        return self._stream.trajectory(times, q, t_call, self.servo_limits, st.q, str(self))
+
+    @property
+    def trajectory_progress(self) -> tuple[int, int] | None:
+        """``(setpoints sent, setpoints)`` of the trajectory being streamed; None without one (another
+        command replaces it)."""
+        return self._stream.trajectory_progress
 
     def speed_joints(self, qd: NDArray[np.float64], *, duration: float | None = None) -> None:
         """Stream joint speeds ``(6,)`` rad/s (speedj, ramped at ``speedj_acceleration``) for ``duration``
