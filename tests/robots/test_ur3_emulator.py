@@ -53,8 +53,22 @@ def emu() -> Iterator[UREmulator]:
         yield e
 
 
+@pytest.fixture(params=["python", "native"])
+def robot(emu: UREmulator, request: pytest.FixtureRequest) -> Iterator[UR3]:
+    """A connected client on each servo stream. The native stream's storm check is off here: the emulator
+    runs in this process, and on the loaded test machine it sends frames in bursts (a real controller does
+    not); the storm hold is tested in crates/urstream and tests/robots/test_ur3_servo_stream.py."""
+    extra = {"servo_stream": request.param, "servo_storm_late": 0} if request.param == "native" else {}
+    r = UR3(client_config(emu, **extra))
+    r.connect()
+    yield r
+    r.disconnect()
+
+
 @pytest.fixture
-def robot(emu: UREmulator) -> Iterator[UR3]:
+def python_robot(emu: UREmulator) -> Iterator[UR3]:
+    """A connected client on the Python stream (whose wait_state returns only after that frame's setpoint
+    went out)."""
     r = UR3(client_config(emu))
     r.connect()
     yield r
@@ -109,21 +123,21 @@ def test_connect_read_state_and_stream_at_125hz(emu: UREmulator, robot: UR3) -> 
     assert np.nanmedian(log["latency"]) < 1.5 * robot.period
 
 
-def test_a_target_stored_after_a_frame_is_never_overtaken(emu: UREmulator, robot: UR3) -> None:
+def test_a_target_stored_after_a_frame_is_never_overtaken(emu: UREmulator, python_robot: UR3) -> None:
     """wait_state() returns only after that frame's message went out: a target stored in reply is the one
     the next frame sends, however fast the caller replies (a reply that overtook the pending target left it
     unsent, and the next step then implied a jump of two periods: a UR speed refusal mid-motion)."""
-    q0 = robot.read_state().q.copy()
+    q0 = python_robot.read_state().q.copy()
     step = np.array([1.0, 0.5, 0.5, 1.0, 1.0, 1.0]) * 1e-4
     target = q0
     for n in range(300):
-        robot.wait_state()
-        sent = robot.sent_target
+        python_robot.wait_state()
+        sent = python_robot.sent_target
         if n > 0:  # the target stored in reply to the previous frame went out with this frame
             assert sent is not None
             np.testing.assert_array_equal(sent, target)
         target = q0 + (n + 1) * step
-        robot.servo_joints(target)  # at once: the fastest possible reply
+        python_robot.servo_joints(target)  # at once: the fastest possible reply
 
 
 def test_e_series_version_streams_at_500hz() -> None:

@@ -144,7 +144,7 @@ class UR3Config:
         connect_timeout: seconds for each connection and the first state frame.
         servo_stream: ``"python"`` (the default: :class:`~.servo_stream.ServoStream`, a Python thread) or
             ``"native"`` (:class:`~.native_stream.NativeServoStream`: a Rust thread that never takes the GIL;
-            no servo callback, ``spin_s`` must be 0).
+            no servo callback, ``spin_s`` must be 0, ``check_speed`` must stay on: it checks every step).
         servo_storm_late, servo_storm_window: the native stream holds and reports a missed-deadline storm
             when ``servo_storm_late`` of the last ``servo_storm_window`` cycles were late (0: no check).
     """
@@ -220,6 +220,8 @@ class UR3Config:
             raise ValueError(f"servo_stream: expected one of {SERVO_STREAMS}, got {self.servo_stream!r}")
         if self.servo_stream == "native" and self.spin_s != 0:
             raise ValueError("spin_s: the native servo stream blocks on the socket; spin_s must be 0")
+        if self.servo_stream == "native" and not self.check_speed:
+            raise ValueError("check_speed: the native servo stream always checks the step; it cannot be off")
         if not 0 <= self.servo_storm_late <= self.servo_storm_window:
             raise ValueError(
                 "servo_storm_late, servo_storm_window: expected 0 <= late <= window, got "
@@ -298,10 +300,9 @@ class UR3(Robot):
 
     @property
     def servo_limits(self) -> ServoLimits:
-        """What every streamed servoj setpoint is checked against: the joint limits and, with
-        ``check_speed``, one period at the joint speed limits as the largest step (else unchecked)."""
-        step = UR3_VELOCITY_LIMITS * self.period if self.config.check_speed else np.full(6, np.inf)
-        return ServoLimits(UR3_JOINT_LOWER.copy(), UR3_JOINT_UPPER.copy(), step)
+        """What trajectories (either stream) and every setpoint the native stream sends are checked against:
+        the joint limits, and one period at the joint speed limits as the largest step."""
+        return ServoLimits(UR3_JOINT_LOWER.copy(), UR3_JOINT_UPPER.copy(), UR3_VELOCITY_LIMITS * self.period)
 
     @property
     def servo_log(self) -> ServoLog:
