@@ -19,20 +19,29 @@ programs with SCHED_FIFO 60/59, standing in for a real-time controller on its ow
 mode the benchmark's own control loop (the main thread) runs with SCHED_FIFO 45 as well, because it holds the
 GIL while it computes a target.
 
+Python against native (``--side-by-side``): the same sine handed to the robot once as a sampled joint
+trajectory (:meth:`UR3.servo_trajectory`), streamed by the Python servo thread (``servo_stream="python"``) or
+by the Rust thread (``"native"``), interleaved case by case, idle and with policy inference running in the
+same process (a torch model forward loop in a thread: ``--inference``); lateness and missed periods as above.
+
 Usage::
 
     python benches/bench_servo.py                       # 60 s per case, writes benches/ur_results.json
     python benches/bench_servo.py --zero-miss           # 10 minutes at 500 Hz, idle, the goal check
+    python benches/bench_servo.py --side-by-side --seconds 60 --out benches/servo_native_results.json
+    python benches/bench_servo.py --side-by-side --zero-miss --streams native   # 10 min native, idle
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -50,6 +59,40 @@ MODES: dict[str, dict[str, Any]] = {
     "fifo": {"spin_s": 0.0, "realtime_priority": 50},
     "spinfifo": {"spin_s": 0.0003, "realtime_priority": 50},
 }
+
+
+class InferenceLoop:
+    """A torch model forward loop in a thread of this process, standing in for policy inference: a small
+    transformer encoder over 512 tokens of width 120 (the policy's token width), batch 1, torch's intra-op
+    threads as set (``torch_threads``). ``passes`` counts forward passes."""
+
+    def __init__(self, torch_threads: int) -> None:
+        import torch
+
+        torch.set_num_threads(torch_threads)
+        torch.manual_seed(0)
+        layer = torch.nn.TransformerEncoderLayer(d_model=120, nhead=8, dim_feedforward=240, batch_first=True)
+        self.model = torch.nn.TransformerEncoder(layer, num_layers=4, enable_nested_tensor=False).eval()
+        self.x = torch.randn(1, 512, 120)
+        self.passes = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="inference", daemon=True)
+
+    def _loop(self) -> None:
+        import torch
+
+        with torch.inference_mode():
+            while not self._stop.is_set():
+                self.model(self.x)
+                self.passes += 1
+
+    def __enter__(self) -> InferenceLoop:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
 
 
 def _hog() -> None:
@@ -81,19 +124,37 @@ def percentiles(x: np.ndarray) -> dict[str, float]:
     }
 
 
-def run_case(version: str, load: int, mode: str, seconds: float, callback: bool) -> dict[str, Any]:
+def run_case(
+    version: str,
+    load: int,
+    mode: str,
+    seconds: float,
+    callback: bool,
+    stream: str = "python",
+    inference: int = 0,
+    trajectory: bool = False,
+) -> dict[str, Any]:
     rt = MODES[mode]["realtime_priority"] is not None
     if rt:
         # the control loop (this thread) holds the GIL too: keep it in the real-time class below the driver
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(45))
     try:
-        return _run_case(version, load, mode, seconds, callback)
+        return _run_case(version, load, mode, seconds, callback, stream, inference, trajectory)
     finally:
         if rt:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
-def _run_case(version: str, load: int, mode: str, seconds: float, callback: bool) -> dict[str, Any]:
+def _run_case(
+    version: str,
+    load: int,
+    mode: str,
+    seconds: float,
+    callback: bool,
+    stream: str,
+    inference: int,
+    trajectory: bool,
+) -> dict[str, Any]:
     proc, ports = start_emulator(version)
     hogs = [mp.Process(target=_hog, daemon=True) for _ in range(load)]
     for h in hogs:
@@ -106,12 +167,15 @@ def _run_case(version: str, load: int, mode: str, seconds: float, callback: bool
             dashboard_port=ports["dashboard"],
             gripper=False,
             read_timeout_ms=100,
+            servo_stream=stream,
+            servo_storm_late=0,  # measure the misses, do not hold on them
             **MODES[mode],
         )
         dash = DashboardClient("127.0.0.1", ports["dashboard"])
         dash.connect()
         loadavg = os.getloadavg()[0]
-        with UR3(cfg) as robot:
+        infer = InferenceLoop(inference) if inference else contextlib.nullcontext()
+        with UR3(cfg) as robot, infer:
             robot.servo_log = ServoLog(int((seconds + 5.0) / robot.period))  # the whole case, no wrap-around
             q0 = robot.read_state().q.copy()
             amp = np.array([0.3, 0.15, 0.15, 0.3, 0.3, 0.3])
@@ -121,7 +185,12 @@ def _run_case(version: str, load: int, mode: str, seconds: float, callback: bool
                 out: np.ndarray = q0 + amp * np.sin(1.0 * k * robot.period)
                 return out
 
-            if callback:
+            if trajectory:
+                # the whole case as one sampled joint path (100 Hz knots, sampled at the period by the stream)
+                knots = np.arange(0.0, seconds + 4.0, 0.01)
+                path = q0 + np.outer(np.sin(1.0 * knots), amp)
+                robot.servo_trajectory(knots, path)
+            elif callback:
 
                 def planner(_state: object) -> np.ndarray:
                     nonlocal k
@@ -136,12 +205,17 @@ def _run_case(version: str, load: int, mode: str, seconds: float, callback: bool
             t_start = time.monotonic()
             while time.monotonic() < end:
                 try:
-                    robot.wait_state(timeout=1.0)
-                    if not callback:
-                        k += 1
-                        robot.servo_joints(target(k))
-                    elif not robot.program_active:
-                        raise RobotFaultError(robot.program_end_reason)
+                    if trajectory:  # the stream runs the path on its own: only watch the program
+                        time.sleep(0.05)
+                        if not robot.program_active:
+                            raise RobotFaultError(robot.program_end_reason)
+                    else:
+                        robot.wait_state(timeout=1.0)
+                        if not callback:
+                            k += 1
+                            robot.servo_joints(target(k))
+                        elif not robot.program_active:
+                            raise RobotFaultError(robot.program_end_reason)
                 except RobotFaultError as exc:  # the stream broke (e.g. the program's read timeout)
                     aborted = f"after {time.monotonic() - t_start:.1f} s: {exc}"
                     break
@@ -149,8 +223,10 @@ def _run_case(version: str, load: int, mode: str, seconds: float, callback: bool
                     robot.servo_log.clear()
                     dash.command("emulator reset stats")
                     reset = True
-            robot.set_servo_callback(None)
+            if callback:
+                robot.set_servo_callback(None)
             log = robot.servo_log.arrays()
+            passes = infer.passes if isinstance(infer, InferenceLoop) else 0
             ctl_stats = json.loads(dash.command("emulator stats"))
         dash.close()
     finally:
@@ -170,6 +246,10 @@ def _run_case(version: str, load: int, mode: str, seconds: float, callback: bool
         "load_procs": load,
         "mode": mode,
         "callback": callback,
+        "stream": stream,
+        "drive": "trajectory" if trajectory else ("callback" if callback else "servo_joints"),
+        "inference_threads": inference,
+        "inference_passes_per_s": passes / seconds if inference else 0.0,
         "seconds": seconds,
         "cycles": int(send.size),
         "loadavg_1min_before": loadavg,
@@ -182,6 +262,23 @@ def _run_case(version: str, load: int, mode: str, seconds: float, callback: bool
         "controller_overruns": int(ctl_stats["overruns"]),
         "aborted": aborted,
     }
+
+
+def side_row(r: dict[str, Any]) -> str:
+    la = r["lateness_ms"]
+    infer = f"{r['inference_passes_per_s']:.1f}/s" if r["inference_threads"] else "–"
+    return (
+        f"| {r['stream']} | {r['mode']} | {infer} | {la['p50']:.3f} / {la['p99']:.3f} / {la['max']:.2f} | "
+        f"{r['jitter_ms']['p99']:.3f} | {r['host_missed_periods']} | {r['controller_missed_servo_cycles']} "
+        f"/ {r['controller_cycles']} | {r['loadavg_1min_before']:.1f} |"
+        + (f" ABORTED {r['aborted']}" if r["aborted"] else "")
+    )
+
+
+SIDE_HEADER = (
+    "| stream | mode | inference | lateness p50/p99/max ms | jitter p99 ms | host missed | ctrl missed / "
+    "cycles | loadavg |\n|---|---|---|---|---|---|---|---|"
+)
 
 
 def row(r: dict[str, Any]) -> str:
@@ -214,10 +311,29 @@ def main() -> int:
         "--callback", action="store_true", help="also run each case with the planner in the servo thread"
     )
     ap.add_argument("--zero-miss", action="store_true", help="10 minutes at 500 Hz, idle, mode spinfifo")
+    ap.add_argument(
+        "--side-by-side",
+        action="store_true",
+        help="500 Hz, the sine as one trajectory, each --streams interleaved, idle and with inference",
+    )
+    ap.add_argument("--streams", default="python,native", help="with --side-by-side: python and/or native")
+    ap.add_argument(
+        "--inference", type=int, default=1, help="with --side-by-side: torch threads of the inference loop"
+    )
+    ap.add_argument("--rounds", type=int, default=1, help="with --side-by-side: repeat the interleaved cases")
     ap.add_argument("--out", type=Path, default=Path(__file__).with_name("ur_results.json"))
     args = ap.parse_args()
-    cases: list[tuple[str, int, str, float, bool]] = []
-    if args.zero_miss:
+    cases: list[tuple[Any, ...]] = []
+    if args.side_by_side:
+        streams = [x.strip() for x in args.streams.split(",")]
+        seconds = 600.0 if args.zero_miss else args.seconds
+        infer_cases = [0] if args.zero_miss else [0, args.inference]
+        for _ in range(args.rounds):
+            for mode in args.modes.split(","):
+                for inference in infer_cases:
+                    for stream in streams:
+                        cases.append(("5.9", 0, mode.strip(), seconds, False, stream, inference, True))
+    elif args.zero_miss:
         cases = [("5.9", 0, "spinfifo", 600.0, False)]
     else:
         for rate in args.rates.split(","):
@@ -228,12 +344,14 @@ def main() -> int:
                     if args.callback:
                         cases.append((version, load, mode.strip(), args.seconds, True))
     results = []
+    fmt = side_row if args.side_by_side else row
     for case in tqdm(cases, desc="servo bench", unit="case"):
         results.append(run_case(*case))
-        tqdm.write(row(results[-1]))
-        machine = {"uname": " ".join(os.uname()), "cpus": os.cpu_count()}
+        tqdm.write(fmt(results[-1]))
+        machine = {"uname": " ".join(os.uname()), "cpus": os.cpu_count(), "loadavg": os.getloadavg()}
         atomic_write_text(args.out, json.dumps({"machine": machine, "results": results}, indent=1))
-    sys.stdout.write(HEADER + "\n" + "\n".join(row(r) for r in results) + "\n")
+    header = SIDE_HEADER if args.side_by_side else HEADER
+    sys.stdout.write(header + "\n" + "\n".join(fmt(r) for r in results) + "\n")
     return 0
 
 

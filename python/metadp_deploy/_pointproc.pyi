@@ -134,6 +134,7 @@ class UrServoStream:
         max_step: NDArray[np.float64],
         realtime_priority: int | None,
         timer_slack_ns: int | None,
+        spin_s: float,
         storm_late: int,
         storm_window: int,
         log_capacity: int,

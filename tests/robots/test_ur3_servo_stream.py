@@ -242,8 +242,6 @@ def test_the_native_stream_keeps_sending_while_python_holds_the_gil(emulator_pro
 def test_native_stream_refuses_what_it_cannot_do(emu: UREmulator) -> None:
     with pytest.raises(ValueError, match="servo_stream"):
         emu.client_config(servo_stream="rust")
-    with pytest.raises(ValueError, match="spin_s"):
-        emu.client_config(servo_stream="native", spin_s=0.0003)
     with pytest.raises(ValueError, match="check_speed"):
         emu.client_config(servo_stream="native", check_speed=False)
     with pytest.raises(ValueError, match="storm"):

@@ -55,7 +55,7 @@ struct UrServoStream {
 impl UrServoStream {
     #[new]
     #[pyo3(signature = (rt_fd, period, read_timeout_ms, poll_timeout_ms, lower, upper, max_step,
-        realtime_priority, timer_slack_ns, storm_late, storm_window, log_capacity, accepted_lengths))]
+        realtime_priority, timer_slack_ns, spin_s, storm_late, storm_window, log_capacity, accepted_lengths))]
     fn new(
         py: Python<'_>,
         rt_fd: i32,
@@ -67,6 +67,7 @@ impl UrServoStream {
         max_step: PyReadonlyArray1<'_, f64>,
         realtime_priority: Option<i32>,
         timer_slack_ns: Option<u64>,
+        spin_s: f64,
         storm_late: u32,
         storm_window: u32,
         log_capacity: usize,
@@ -84,6 +85,7 @@ impl UrServoStream {
             poll_timeout_ms,
             realtime_priority,
             timer_slack_ns,
+            spin_s,
             limits,
             storm_late,
             storm_window,

@@ -39,6 +39,9 @@ pub struct Config {
     pub realtime_priority: Option<i32>,
     /// Timer slack of the thread, ns (None leaves it).
     pub timer_slack_ns: Option<u64>,
+    /// Sleep until this long before the expected frame, then poll the socket without sleeping until it
+    /// arrives (0: block in poll). Lowers the wake-up latency at the cost of that much CPU per period.
+    pub spin_s: f64,
     /// Joint limits and the step limit for every servoj setpoint sent.
     pub limits: Limits,
     /// A storm: at least `storm_late` late cycles (frames that arrived in a batch, so a period went
@@ -172,6 +175,12 @@ impl Stream {
                     "stream: realtime priority must be 1..99, got {p}"
                 )));
             }
+        }
+        if !(cfg.spin_s.is_finite() && (0.0..=0.002).contains(&cfg.spin_s)) {
+            return Err(value(format!(
+                "stream: spin_s must be in [0, 0.002] s, got {}",
+                cfg.spin_s
+            )));
         }
         if cfg.storm_late > 0 && cfg.storm_window < cfg.storm_late {
             return Err(value(format!(
@@ -529,6 +538,30 @@ enum Wake {
     Closed(String),
 }
 
+fn readable_now(fd: RawFd) -> bool {
+    let mut pfd = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    // SAFETY: one valid pollfd; a zero timeout never blocks.
+    unsafe { libc::poll(&raw mut pfd, 1, 0) != 0 }
+}
+
+/// Sleep until `spin_s` before `expected`, then poll without sleeping until the socket is readable (or
+/// a period after `expected`, when the frame is late and the blocking poll takes over).
+fn spin_until_frame(fd: RawFd, expected: f64, spin_s: f64, period: f64) {
+    let now = monotonic();
+    let wake = expected - spin_s;
+    if wake > now {
+        std::thread::sleep(Duration::from_secs_f64(wake - now));
+    }
+    let give_up = expected + period;
+    while !readable_now(fd) && monotonic() < give_up {
+        std::hint::spin_loop();
+    }
+}
+
 fn poll_recv(fd: RawFd, buf: &mut [u8], timeout_ms: i32) -> Wake {
     let mut pfd = libc::pollfd {
         fd,
@@ -612,9 +645,13 @@ fn run(shared: &SharedLock, stop: &AtomicBool, rt: &OwnedFd, cfg: &Config) {
     }
     let mut splitter = Splitter::new(&cfg.accepted_lengths);
     let mut buf = vec![0u8; 65536];
+    let mut expected = 0.0;
     let lost = loop {
         if stop.load(Ordering::SeqCst) {
             break None;
+        }
+        if cfg.spin_s > 0.0 && expected > 0.0 {
+            spin_until_frame(rt.as_raw_fd(), expected, cfg.spin_s, cfg.period);
         }
         let wake = poll_recv(rt.as_raw_fd(), &mut buf, cfg.poll_timeout_ms);
         if stop.load(Ordering::SeqCst) {
@@ -628,6 +665,7 @@ fn run(shared: &SharedLock, stop: &AtomicBool, rt: &OwnedFd, cfg: &Config) {
         let t_recv = monotonic();
         let (count, newest) = splitter.feed(&buf[..n]);
         let Some(frame) = newest else { continue };
+        expected = t_recv + cfg.period;
         let mut s = lock(shared);
         s.stats.bad_frames = splitter.bad_frames;
         s.stats.skipped_bytes = splitter.skipped_bytes;

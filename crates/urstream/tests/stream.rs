@@ -29,6 +29,7 @@ fn config(step: f64, storm_late: u32) -> Config {
         poll_timeout_ms: 100,
         realtime_priority: None,
         timer_slack_ns: Some(1),
+        spin_s: 0.0,
         limits: Limits::new([-6.0; 6], [6.0; 6], [step; 6]).unwrap(),
         storm_late,
         storm_window: 20,
@@ -140,6 +141,23 @@ fn a_straight_line_reaches_its_target_one_setpoint_per_frame() {
     let rows = r.stream.log_rows();
     assert_eq!(rows.len(), n + 2);
     assert!(rows.iter().all(|row| row[1] >= row[0]));
+}
+
+#[test]
+fn spinning_before_the_frame_streams_the_same_setpoints() {
+    let q0 = [0.0; 6];
+    let q1 = [0.05; 6];
+    let mut cfg = config(0.01, 0);
+    cfg.spin_s = 0.0003;
+    let mut r = rig(q0, cfg);
+    r.cycle(1);
+    let n = r.stream.trajectory(&[0.0, 0.1], &[q0, q1], 0.0).unwrap();
+    for _ in 0..n {
+        std::thread::sleep(Duration::from_micros(1500));
+        assert_eq!(r.cycle(1).0, mode::SERVOJ);
+    }
+    assert!((r.q[0] - q1[0]).abs() < 1e-6);
+    assert_eq!(r.stream.stats().missed_periods, 0);
 }
 
 #[test]

@@ -88,6 +88,7 @@ class NativeServoStream:
         realtime_priority: SCHED_FIFO priority of the Rust thread (None: normal scheduling); a refusal is
             logged as a warning and the thread runs with normal priority.
         timer_slack_ns: timer slack of the Rust thread, ns (None leaves it).
+        spin_s: sleep until this long before the expected frame, then poll without sleeping (0: block).
         storm_late, storm_window: a missed-deadline storm is ``storm_late`` late cycles within the last
             ``storm_window`` (0: no storm check).
 
@@ -106,6 +107,7 @@ class NativeServoStream:
         read_timeout_ms: int,
         realtime_priority: int | None = None,
         timer_slack_ns: int | None = 1,
+        spin_s: float = 0.0,
         storm_late: int = 25,
         storm_window: int = 250,
     ) -> None:
@@ -122,6 +124,7 @@ class NativeServoStream:
         self.read_timeout_ms = read_timeout_ms
         self.realtime_priority = realtime_priority
         self.timer_slack_ns = timer_slack_ns
+        self.spin_s = spin_s
         self.storm_late = storm_late
         self.storm_window = storm_window
         self.core: Any = None
@@ -145,6 +148,7 @@ class NativeServoStream:
             self.limits.max_step,
             self.realtime_priority,
             self.timer_slack_ns,
+            self.spin_s,
             self.storm_late,
             self.storm_window,
             self._log_capacity,

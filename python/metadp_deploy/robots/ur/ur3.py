@@ -144,7 +144,7 @@ class UR3Config:
         connect_timeout: seconds for each connection and the first state frame.
         servo_stream: ``"python"`` (the default: :class:`~.servo_stream.ServoStream`, a Python thread) or
             ``"native"`` (:class:`~.native_stream.NativeServoStream`: a Rust thread that never takes the GIL;
-            no servo callback, ``spin_s`` must be 0, ``check_speed`` must stay on: it checks every step).
+            no servo callback; ``check_speed`` must stay on: it checks every step).
         servo_storm_late, servo_storm_window: the native stream holds and reports a missed-deadline storm
             when ``servo_storm_late`` of the last ``servo_storm_window`` cycles were late (0: no check).
     """
@@ -218,8 +218,6 @@ class UR3Config:
             raise ValueError("connect_timeout and program_connect_timeout must be > 0 s")
         if self.servo_stream not in SERVO_STREAMS:
             raise ValueError(f"servo_stream: expected one of {SERVO_STREAMS}, got {self.servo_stream!r}")
-        if self.servo_stream == "native" and self.spin_s != 0:
-            raise ValueError("spin_s: the native servo stream blocks on the socket; spin_s must be 0")
         if self.servo_stream == "native" and not self.check_speed:
             raise ValueError("check_speed: the native servo stream always checks the step; it cannot be off")
         if not 0 <= self.servo_storm_late <= self.servo_storm_window:
@@ -281,6 +279,7 @@ class UR3(Robot):
                 read_timeout_ms=cfg.read_timeout_ms,
                 realtime_priority=cfg.realtime_priority,
                 timer_slack_ns=cfg.timer_slack_ns,
+                spin_s=cfg.spin_s,
                 storm_late=cfg.servo_storm_late,
                 storm_window=cfg.servo_storm_window,
             )
