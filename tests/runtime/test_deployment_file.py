@@ -45,6 +45,7 @@ def test_every_field_of_the_real_ur3_example_reaches_the_run() -> None:
     assert robot.ur3 == {
         "read_timeout_ms": 50,
         "realtime_priority": 80,
+        "servo_stream": "python",
         "gripper": True,
         "gripper_speed": 255,
         "gripper_force": 153,
@@ -79,6 +80,7 @@ BAD = [
     (("robot",), "version", "cb2", "robot.version"),
     (("robot",), "servo_rate_hz", 250.0, "robot.servo_rate_hz"),
     (("robot",), "realtime_priority", 120, "robot.realtime_priority"),
+    (("robot",), "servo_stream", "rust", "robot.servo_stream"),
     (("robot",), "read_timeout_ms", 500, "robot.read_timeout_ms"),
     (("robot",), "speed_scaling", 1.5, "robot.speed_scaling"),
     (("robot",), "speed_scaling", "fast", "robot.speed_scaling"),

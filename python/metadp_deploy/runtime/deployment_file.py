@@ -93,6 +93,8 @@ class RobotSection:
         servo_rate_hz: the setpoint rate (0: the robot's own). UR3: must be the version's rate (the
             controller clocks the loop); Panda: franky's control rate, 1..1000.
         realtime_priority: SCHED_FIFO priority of the servo thread (UR3; None: normal scheduling).
+        servo_stream: UR3 only: ``"python"`` or ``"native"`` (the Rust servo stream that never takes the GIL,
+            ``UR3Config.servo_stream``).
         read_timeout_ms: UR3: the control program stops the arm after this long without a setpoint, 1..200.
         speed_scaling: scales the Cartesian limits of every motion (and the Panda's dynamics factor), (0, 1].
         gripper: the gripper.
@@ -103,6 +105,7 @@ class RobotSection:
     version: Literal["auto", "cb3", "e-series"] = "auto"
     servo_rate_hz: float = 0.0
     realtime_priority: int | None = None
+    servo_stream: str = "python"
     read_timeout_ms: int = 50
     speed_scaling: float = 1.0
     gripper: GripperSection = dataclasses.field(default_factory=GripperSection)
@@ -140,6 +143,10 @@ class RobotSection:
                 raise ValueError(f"robot.realtime_priority: a UR3 setting, the robot is {self.kind}")
             if not 1 <= self.realtime_priority <= 99:
                 raise ValueError(f"robot.realtime_priority: expected 1..99, got {self.realtime_priority}")
+        if self.servo_stream not in ("python", "native"):
+            raise ValueError(f"robot.servo_stream: expected 'python' or 'native', got {self.servo_stream!r}")
+        if self.servo_stream != "python" and self.kind != "ur3":
+            raise ValueError(f"robot.servo_stream: a UR3 setting, the robot is {self.kind}")
         if not 1 <= self.read_timeout_ms <= 200:
             raise ValueError(f"robot.read_timeout_ms: expected 1..200 ms, got {self.read_timeout_ms}")
         if not 0 < self.speed_scaling <= 1:
@@ -151,6 +158,7 @@ class RobotSection:
             ur3: dict[str, Any] = {
                 "read_timeout_ms": self.read_timeout_ms,
                 "realtime_priority": self.realtime_priority,
+                "servo_stream": self.servo_stream,
                 "gripper": self.gripper.enabled,
                 "gripper_speed": round(255 * self.gripper.speed),
                 "gripper_force": round(255 * self.gripper.force),
