@@ -63,31 +63,36 @@ MODES: dict[str, dict[str, Any]] = {
 
 class InferenceLoop:
     """A torch model forward loop in a thread of this process, standing in for policy inference: a small
-    transformer encoder over 512 tokens of width 120 (the policy's token width), batch 1, torch's intra-op
-    threads as set (``torch_threads``). ``passes`` counts forward passes."""
+    transformer encoder over 512 tokens of width 120 (the policy's token width), batch 1, ``torch_threads``
+    intra-op threads. The thread drops to normal scheduling before it builds the model (it would inherit
+    the real-time class of the benchmark's main thread, and a busy SCHED_FIFO thread trips the kernel's
+    real-time throttling: 50 ms stalls of every real-time thread). ``passes`` counts forward passes."""
 
     def __init__(self, torch_threads: int) -> None:
-        import torch
-
-        torch.set_num_threads(torch_threads)
-        torch.manual_seed(0)
-        layer = torch.nn.TransformerEncoderLayer(d_model=120, nhead=8, dim_feedforward=240, batch_first=True)
-        self.model = torch.nn.TransformerEncoder(layer, num_layers=4, enable_nested_tensor=False).eval()
-        self.x = torch.randn(1, 512, 120)
+        self.torch_threads = torch_threads
         self.passes = 0
         self._stop = threading.Event()
+        self._ready = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="inference", daemon=True)
 
     def _loop(self) -> None:
         import torch
 
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        torch.set_num_threads(self.torch_threads)
+        torch.manual_seed(0)
+        layer = torch.nn.TransformerEncoderLayer(d_model=120, nhead=8, dim_feedforward=240, batch_first=True)
+        model = torch.nn.TransformerEncoder(layer, num_layers=4, enable_nested_tensor=False).eval()
+        x = torch.randn(1, 512, 120)
+        self._ready.set()
         with torch.inference_mode():
             while not self._stop.is_set():
-                self.model(self.x)
+                model(x)
                 self.passes += 1
 
     def __enter__(self) -> InferenceLoop:
         self._thread.start()
+        self._ready.wait(timeout=60)
         return self
 
     def __exit__(self, *exc: object) -> None:
