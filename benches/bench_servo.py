@@ -180,7 +180,8 @@ def _run_case(
         dash.connect()
         loadavg = os.getloadavg()[0]
         infer = InferenceLoop(inference) if inference else contextlib.nullcontext()
-        with UR3(cfg) as robot, infer:
+        # inference starts (and loads its model) before the robot connects, as a deployment loads its policy
+        with infer, UR3(cfg) as robot:
             robot.servo_log = ServoLog(int((seconds + 5.0) / robot.period))  # the whole case, no wrap-around
             q0 = robot.read_state().q.copy()
             amp = np.array([0.3, 0.15, 0.15, 0.3, 0.3, 0.3])
@@ -190,11 +191,15 @@ def _run_case(
                 out: np.ndarray = q0 + amp * np.sin(1.0 * k * robot.period)
                 return out
 
+            aborted = ""
             if trajectory:
                 # the whole case as one sampled joint path (100 Hz knots, sampled at the period by the stream)
                 knots = np.arange(0.0, seconds + 4.0, 0.01)
                 path = q0 + np.outer(np.sin(1.0 * knots), amp)
-                robot.servo_trajectory(knots, path)
+                try:
+                    robot.servo_trajectory(knots, path)
+                except RobotFaultError as exc:  # the stream broke before the motion started
+                    aborted = f"at the start: {exc}"
             elif callback:
 
                 def planner(_state: object) -> np.ndarray:
@@ -206,9 +211,8 @@ def _run_case(
             warmup_end = time.monotonic() + 2.0
             reset = False
             end = warmup_end + seconds
-            aborted = ""
             t_start = time.monotonic()
-            while time.monotonic() < end:
+            while not aborted and time.monotonic() < end:
                 try:
                     if trajectory:  # the stream runs the path on its own: only watch the program
                         time.sleep(0.05)

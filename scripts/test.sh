@@ -15,6 +15,8 @@ export PATH="$PWD/$VENV/bin:$PATH"
 
 echo "== cargo test / clippy"
 cargo test -q -p pointproc
+cargo test -q -p urstream
+cargo clippy -q -p urstream --all-targets -- -D warnings
 cargo clippy -q -p pointproc --all-targets -- -D warnings
 cargo clippy -q -p pointproc --all-targets --features python -- -D warnings
 
