@@ -5,6 +5,8 @@ conventions; these functions expect C-contiguous arrays of exactly the dtypes be
 ``ValueError`` / ``TypeError`` otherwise.
 """
 
+from typing import Self, final
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -138,13 +140,14 @@ def ur_sample_trajectory(
     max_step: NDArray[np.float64],
 ) -> NDArray[np.float64]: ...
 
+@final
 class UrServoStream:
     """The UR servo stream of the ``urstream`` crate on its own OS thread; typed facade:
     :class:`metadp_deploy.robots.ur.native_stream.NativeServoStream`. Value errors raise ``ValueError``,
     commands the stream cannot take now (a fault hold, freedrive, no frame yet) ``RuntimeError``."""
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         rt_fd: int,
         period: float,
         read_timeout_ms: int,
@@ -159,7 +162,7 @@ class UrServoStream:
         storm_window: int,
         log_capacity: int,
         accepted_lengths: list[int],
-    ) -> None: ...
+    ) -> Self: ...
     def reset(self, q_now: NDArray[np.float64]) -> None: ...
     def servoj(self, q: NDArray[np.float64], t_call: float) -> None: ...
     def trajectory(self, times: NDArray[np.float64], q: NDArray[np.float64], t_call: float) -> int: ...

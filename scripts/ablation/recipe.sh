@@ -10,6 +10,7 @@
 # (--resume), an evaluation folder keeps its recorded episodes. Run it again after an interruption.
 # The results land in WORK_DIR/<variant>/eval/eval_info.json; scripts/ablation/table.py turns them into the
 # README's table and WORK_DIR/ablation.json (commit that JSON next to this script).
+# VARIANTS="metadp no-meta" trains and evaluates only those (default: all four, in this order).
 set -euo pipefail
 WORK=${1:?usage: recipe.sh WORK_DIR [STEPS [FINISH_STEPS]]}
 STEPS=${2:-12000}
@@ -17,6 +18,7 @@ FINISH_STEPS=${3:-4000}
 HERE=$(cd "$(dirname "$0")" && pwd)
 MDP=${MDP:-metadp-deploy}
 DEVICE=${DEVICE:-cpu}
+VARIANTS=${VARIANTS:-metadp no-meta no-ee neither}
 
 # 1. The demonstrations: 100 centred grasps (seed 0) and 200 off-centre grasps (seed 1, up to 8 mm).
 $MDP sim-demos --task peg-insertion --episodes 100 --seed 0 --out "$WORK/demos" --no-progress
@@ -39,7 +41,11 @@ for variant in metadp no-meta no-ee neither; do
     done
 done
 
-for variant in metadp no-meta no-ee neither; do
+for variant in $VARIANTS; do
+    case "$variant" in
+        metadp | no-meta | no-ee | neither) ;;
+        *) echo "recipe.sh: unknown variant '$variant' in VARIANTS (metadp, no-meta, no-ee, neither)" >&2; exit 2 ;;
+    esac
     run="$WORK/$variant/run"
     resume=()
     [ -e "$run/latest" ] && resume=(--resume)
