@@ -14,7 +14,8 @@
 //! levels for very long rows), the leftover whole vectors into the first, the four are added in order,
 //! then the leftover scalars and the vector's lanes are added one by one; for shorter rows the same
 //! four-accumulator scheme over scalars. The distances therefore equal torch's bit for bit when torch
-//! uses that vector width (8 floats under its AVX2/default kernels, 16 under AVX-512), so even near-ties
+//! uses that vector width (8 floats under its AVX2/default kernels, 16 under AVX-512 ones; torch's sum runs
+//! the AVX2 kernel even on AVX-512 CPUs, so the policy measures the width), so even near-ties
 //! break the same way; under another width they differ by a few ulp (relative error ≤ D·2⁻²⁴), which
 //! only matters for tokens whose distances are that close. Exact ties (equal vectors, or sums that are
 //! exact such as small integer coordinates) are identical under every order.

@@ -13,6 +13,7 @@ gradient.
 from __future__ import annotations
 
 import functools
+import logging
 from typing import Literal
 
 import torch
@@ -20,6 +21,8 @@ import torch
 from metadp_deploy import pointcloud
 
 __all__ = ["farthest_point_sample", "farthest_point_sample_torch"]
+
+logger = logging.getLogger(__name__)
 
 
 def farthest_point_sample(
@@ -99,5 +102,30 @@ def _check_finite(points: torch.Tensor, valid: torch.Tensor | None) -> None:
 
 @functools.cache
 def _torch_sum_lanes() -> Literal[8, 16]:
-    """The float32 vector width of torch's CPU kernels, whose summation order the native distances copy."""
-    return 16 if torch.backends.cpu.get_cpu_capability() == "AVX512" else 8
+    """The float32 vector width of torch's CPU sum kernel, whose summation order the native distances copy.
+
+    Measured, not read off the CPU: torch builds register most kernels, the sum among them, only up to AVX2
+    (8 floats) even where ``torch.backends.cpu.get_cpu_capability()`` says AVX512. The probe sums rows of 24
+    floats, where the two widths add in different orders (8 lanes: three vectors lane by lane, then the
+    lanes; 16 lanes: one vector, the 8 leftover scalars, then the lanes), and keeps the width whose order
+    torch reproduces bit for bit (8 when neither does, with a warning: near-ties may then break otherwise).
+    """
+    rows = torch.rand(256, 24, generator=torch.Generator().manual_seed(0), dtype=torch.float32) * 3
+    got = rows.sum(-1)
+    eight = (rows[:, 0:8] + rows[:, 8:16]) + rows[:, 16:24]
+    sixteen = rows[:, 0:16]
+    by_lanes: dict[int, torch.Tensor] = {}
+    for lanes, vec, tail in ((8, eight, rows[:, :0]), (16, sixteen, rows[:, 16:24])):
+        acc = torch.zeros(rows.shape[0], dtype=torch.float32)
+        for j in range(tail.shape[1]):
+            acc = acc + tail[:, j]
+        for j in range(vec.shape[1]):
+            acc = acc + vec[:, j]
+        by_lanes[lanes] = acc
+    if torch.equal(got, by_lanes[16]) and not torch.equal(got, by_lanes[8]):
+        return 16
+    if not torch.equal(got, by_lanes[8]):
+        logger.warning(
+            "torch's CPU sum follows neither the 8- nor the 16-lane order; native FPS near-ties may differ"
+        )
+    return 8
