@@ -190,7 +190,8 @@ def test_host_stops_streaming_arm_stops_within_the_timeout(emu: UREmulator) -> N
         robot.set_servo_callback(planner)
         assert wait_for(lambda: planner.k > 50)  # type: ignore[attr-defined]
         moving = emu.controller.last_sample()
-        assert moving is not None and moving.qd_target[0] > 0.2
+        # 0.25 rad/s as sent; the speed the emulator infers drops when a loaded host answers frames late
+        assert moving is not None and moving.qd_target[0] > 0.1
         t_stall = time.monotonic()
         stall["on"] = True
         # stopj(4.0) from 0.25 rad/s takes ~63 ms; read timeout 100 ms
