@@ -15,17 +15,14 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
+# The extension always carries the native stream: an old build fails here (ImportError), it is never skipped.
+from metadp_deploy._pointproc import ur_sample_trajectory
 from metadp_deploy.robots.base import DeviceNotConnectedError, RobotCommandError, RobotFaultError
 from metadp_deploy.robots.ur import UR3, UR3Config
 from metadp_deploy.robots.ur.constants import UR3_JOINT_LOWER, UR3_JOINT_UPPER, UR3_VELOCITY_LIMITS
-from metadp_deploy.robots.ur.native_stream import NativeServoStream, native_stream_available
+from metadp_deploy.robots.ur.native_stream import NativeServoStream
 from metadp_deploy.robots.ur.servo_stream import ServoLimits, sample_trajectory
 from metadp_deploy.sim.ur_emulator import EmulatorConfig, EmulatorPorts, UREmulator
-
-if not native_stream_available():
-    pytest.skip("the compiled extension has no native servo stream (rebuild it)", allow_module_level=True)
-
-from metadp_deploy import _pointproc
 
 pytestmark = pytest.mark.sim
 
@@ -47,7 +44,7 @@ def limits(step: float = 0.01) -> ServoLimits:
 
 def native_sample(times: NDArray[np.float64], q: NDArray[np.float64], lim: ServoLimits) -> NDArray:
     return np.asarray(
-        _pointproc.ur_sample_trajectory(
+        ur_sample_trajectory(
             np.ascontiguousarray(times), np.ascontiguousarray(q), PERIOD, lim.lower, lim.upper, lim.max_step
         )
     )
