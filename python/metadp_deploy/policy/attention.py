@@ -32,12 +32,15 @@ __all__ = [
     "RotaryPositionEncoding3D",
     "apply_rotary",
     "modulate",
+    "pack_index",
+    "pack_rope",
     "padded_head_dim",
     "sinusoidal_embedding",
 ]
 
 Rope = tuple[torch.Tensor, torch.Tensor]
-"""Rotary code ``(cos, sin)``, each ``(B, N, F)``."""
+"""Rotary code ``(cos, sin)``, each ``(B, N, F)``, or ``(B, N, P)`` in the packed head layout of
+:class:`RotaryAttention` (:func:`pack_rope`)."""
 
 KV = tuple[torch.Tensor, torch.Tensor]
 """Projected keys (rotated) and values in head layout, each ``(B, h, M, d')``: ``d' = padded_head_dim(d)``,
@@ -88,7 +91,7 @@ def modulate(x: torch.Tensor, film: torch.Tensor | None) -> torch.Tensor:
     if film is None:
         return x
     gamma, beta = film.chunk(2, dim=-1)
-    return x * (1 + gamma[:, None]) + beta[:, None]
+    return torch.addcmul(beta[:, None], x, 1 + gamma[:, None])
 
 
 def sinusoidal_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -104,13 +107,26 @@ class RotaryAttention(nn.Module):
     """Multi-head attention whose queries and keys carry the rotary code (when given).
 
     The keys/values of a token set can be projected once (:meth:`project_kv`) and reused.
+
+    Layout: attention runs on heads zero-padded from ``d`` to ``d' = padded_head_dim(d)`` channels, i.e. on
+    ``P = h·d'`` packed channels (channel ``c`` of the width-``F`` layout sits at ``(c // d)·d' + c % d``).
+    The projections write that layout directly (their weights are the module's, with zero rows for the
+    padding), and the rotary code is applied in it: the pairwise rotation is a fixed signed permutation of
+    the projected channels, so its rotated half ``x·R`` comes out of the same matrix product (weight rows
+    permuted and negated) and the rotation is ``a·cos + b·sin`` with no reshuffling of activations. The
+    output projection reads the packed layout (zero columns for the padding). Same values as projecting,
+    rotating, padding, attending and slicing, up to float rounding. The packed weights are rebuilt on
+    every call while autograd records, and cached (against the parameters' versions) when it does not.
     """
 
     def __init__(self, width: int, heads: int, dropout: float = 0.0) -> None:
         super().__init__()
+        if width % heads != 0:
+            raise ValueError(f"width: {width} is not a multiple of heads ({heads})")
         self.width, self.heads, self.dropout = width, heads, dropout
         self.head_dim = width // heads
         self.padded_dim = padded_head_dim(self.head_dim)
+        self.packed = heads * self.padded_dim
         self.q_proj = nn.Linear(width, width)
         self.kv_proj = nn.Linear(width, 2 * width)
         self.out_proj = nn.Linear(width, width)
@@ -118,20 +134,96 @@ class RotaryAttention(nn.Module):
             nn.init.xavier_uniform_(lin.weight)
             nn.init.zeros_(lin.bias)
         nn.init.zeros_(self.out_proj.bias)
+        c = torch.arange(width)
+        self.register_buffer("pack_index", pack_index(width, heads), persistent=False)
+        self.register_buffer("pair_index", c ^ 1, persistent=False)
+        self.register_buffer("pair_sign", torch.where(c % 2 == 0, -1.0, 1.0), persistent=False)
+        self._cache: dict[str, tuple[tuple[int, ...], torch.Tensor, torch.Tensor]] = {}
 
-    def _split(self, x: torch.Tensor) -> torch.Tensor:
-        """``(B, N, F)`` → ``(B, h, N, d')``, zero-padded from ``d`` to ``d'`` channels per head."""
-        x = x.reshape(*x.shape[:-1], self.heads, self.head_dim)
-        if self.padded_dim != self.head_dim:
-            x = F.pad(x, (0, self.padded_dim - self.head_dim))
-        return x.transpose(1, 2)
+    # ---- packed weights --------------------------------------------------------------------------------
+
+    def _pack_rows(
+        self, w: torch.Tensor, b: torch.Tensor, rotated: bool
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows ``(F, F_in)`` / ``(F,)`` of a projection → the packed ``(P, F_in)`` / ``(P,)``; ``rotated``:
+        the rows of ``x·R`` (the pair partner's row, negated on even channels)."""
+        if rotated:
+            sign: torch.Tensor = self.pair_sign  # type: ignore[assignment]
+            pair: torch.Tensor = self.pair_index  # type: ignore[assignment]
+            w = w.index_select(0, pair) * sign.to(w.dtype)[:, None]
+            b = b.index_select(0, pair) * sign.to(b.dtype)
+        if self.packed == self.width:
+            return w, b
+        idx: torch.Tensor = self.pack_index  # type: ignore[assignment]
+        wp = w.new_zeros(self.packed, w.shape[1]).index_copy(0, idx, w)
+        return wp, b.new_zeros(self.packed).index_copy(0, idx, b)
+
+    def _weights(self, kind: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """Packed weight and bias of ``kind``: ``q`` ``(P, F)``, ``qr`` (with the rotated half, ``(2P, F)``),
+        ``kv`` ``(2P, F)``, ``kvr`` (keys, rotated keys, values: ``(3P, F)``) or ``out`` ``(F, P)``."""
+        params = (self.q_proj, self.kv_proj, self.out_proj)
+        record = torch.is_grad_enabled() and any(p.requires_grad for m in params for p in m.parameters())
+        key: tuple[int, ...] = ()
+        if not record:
+            key = tuple(v for m in params for p in (m.weight, m.bias) for v in (p.data_ptr(), p._version))
+            hit = self._cache.get(kind)
+            if hit is not None and hit[0] == key:
+                return hit[1], hit[2]
+        w, b = self._build(kind)
+        if not record:
+            self._cache[kind] = (key, w, b)
+        return w, b
+
+    def _build(self, kind: str) -> tuple[torch.Tensor, torch.Tensor]:
+        f = self.width
+        if kind == "out":
+            w = self.out_proj.weight
+            if self.packed != f:
+                idx: torch.Tensor = self.pack_index  # type: ignore[assignment]
+                w = w.new_zeros(f, self.packed).index_copy(1, idx, w)
+            return w, self.out_proj.bias
+        if kind in ("q", "qr"):
+            src_w, src_b = self.q_proj.weight, self.q_proj.bias
+            parts = [self._pack_rows(src_w, src_b, False)]
+            if kind == "qr":
+                parts.append(self._pack_rows(src_w, src_b, True))
+        else:
+            kw, vw = self.kv_proj.weight[:f], self.kv_proj.weight[f:]
+            kb, vb = self.kv_proj.bias[:f], self.kv_proj.bias[f:]
+            parts = [self._pack_rows(kw, kb, False)]
+            if kind == "kvr":
+                parts.append(self._pack_rows(kw, kb, True))
+            parts.append(self._pack_rows(vw, vb, False))
+        return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+
+    # ---- attention ------------------------------------------------------------------------------------
+
+    def packed_rope(self, rope: Rope) -> Rope:
+        """A rotary code in the width layout ``(B, N, F)`` → the packed layout ``(B, N, P)`` (a code
+        already packed is returned as is). Pack once and reuse it: every layer of one width and head
+        count shares the layout."""
+        return pack_rope(rope, self.width, self.heads)
+
+    def _rotate(self, x: torch.Tensor, rope: Rope) -> torch.Tensor:
+        """``x (B, N, 2P) = [a | a·R]`` → ``a·cos + (a·R)·sin`` ``(B, N, P)``."""
+        cos, sin = self.packed_rope(rope)
+        p = self.packed
+        return torch.addcmul(x[..., :p] * cos, x[..., p : 2 * p], sin)
+
+    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, N, P)`` (any strides with a unit last stride) → ``(B, h, N, d')`` (a view)."""
+        return x.view(*x.shape[:-1], self.heads, self.padded_dim).transpose(1, 2)
 
     def project_kv(self, value: torch.Tensor, rope: Rope | None) -> KV:
-        """Keys (rotated) and values of ``value (B, M, F)`` in head layout."""
-        k, v = self.kv_proj(value).chunk(2, dim=-1)
-        if rope is not None:
-            k = apply_rotary(k, rope)
-        return self._split(k), self._split(v)
+        """Keys (rotated) and values of ``value (B, M, F)`` in head layout; ``rope`` in either layout."""
+        p = self.packed
+        if rope is None:
+            w, b = self._weights("kv")
+            kv = F.linear(value, w, b)
+            return self._heads(kv[..., :p]), self._heads(kv[..., p:])
+        w, b = self._weights("kvr")
+        kv = F.linear(value, w, b)
+        return self._heads(self._rotate(kv, rope)), self._heads(kv[..., 2 * p :])
 
     def forward(
         self,
@@ -141,18 +233,45 @@ class RotaryAttention(nn.Module):
         key_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Attend ``query (B, N, F)`` to ``kv``; ``key_mask (B, M)``, True attends. → ``(B, N, F)``."""
-        q = self.q_proj(query)
-        if query_rope is not None:
-            q = apply_rotary(q, query_rope)
+        if query_rope is None:
+            w, b = self._weights("q")
+            q = F.linear(query, w, b)
+        else:
+            w, b = self._weights("qr")
+            q = self._rotate(F.linear(query, w, b), query_rope)
         mask = None if key_mask is None else key_mask[:, None, None, :]
         drop = self.dropout if self.training else 0.0
         out = F.scaled_dot_product_attention(
-            self._split(q), kv[0], kv[1], attn_mask=mask, dropout_p=drop, scale=self.head_dim**-0.5
+            self._heads(q), kv[0], kv[1], attn_mask=mask, dropout_p=drop, scale=self.head_dim**-0.5
         )
-        if self.padded_dim != self.head_dim:
-            out = out[..., : self.head_dim]
-        result: torch.Tensor = self.out_proj(out.transpose(1, 2).flatten(-2))
+        wo, bo = self._weights("out")
+        result: torch.Tensor = F.linear(out.transpose(1, 2).flatten(-2), wo, bo)
         return result
+
+
+def pack_index(width: int, heads: int) -> torch.Tensor:
+    """``(F,)`` int64: where channel ``c`` of the width layout sits in the packed head layout,
+    ``(c // d)·d' + c % d`` (see :class:`RotaryAttention`)."""
+    d = width // heads
+    c = torch.arange(width)
+    return (c // d) * padded_head_dim(d) + c % d
+
+
+def pack_rope(rope: Rope, width: int, heads: int) -> Rope:
+    """Rotary code ``(B, N, F)`` → packed ``(B, N, P)`` with zeros in the padding channels (those of the
+    projections are zero too); a code whose last dimension is already ``P`` is returned as is."""
+    p = heads * padded_head_dim(width // heads)
+    cos, sin = rope
+    if cos.shape[-1] == p:
+        return rope
+    if cos.shape[-1] != width:
+        raise ValueError(f"rope: expected a last dimension of {width} or {p}, got {tuple(cos.shape)}")
+    idx = pack_index(width, heads).to(cos.device)
+    shape = (*cos.shape[:-1], p)
+    return (
+        cos.new_zeros(shape).index_copy(-1, idx, cos),
+        sin.new_zeros(shape).index_copy(-1, idx, sin),
+    )
 
 
 class RelativeAttentionLayer(nn.Module):

@@ -2,6 +2,11 @@
 
 All take RGB ``(B, 3, H, W)`` float in [0, 1] and normalise it themselves. Level ``resK`` has stride ``2^K``.
 
+Inference (eval mode, autograd off; a frozen trunk always runs so): each convolution followed by a
+BatchNorm runs as one convolution with the BatchNorm folded in (weights cached against the parameters'
+versions), and the ResNets run channels-last (NHWC), which oneDNN's CPU convolutions prefer; the returned
+maps are then channels-last too. Same values up to float rounding; training runs the layers as written.
+
 - :class:`ClipResNet`: CLIP's ``ModifiedResNet`` trunk (RN50: layers 3-4-6-3, width 64; a 3-conv stem,
   anti-aliased strided convolutions by average pooling), CLIP normalisation. Parameter names equal those
   of OpenAI's ``visual.*`` weights, so ``RN50.pt`` loads into it. Channels 64/256/512/1024/2048.
@@ -21,6 +26,7 @@ import warnings
 import zipfile
 from collections import OrderedDict
 from pathlib import Path
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -38,6 +44,7 @@ __all__ = [
     "SmallCNN",
     "TorchvisionResNet",
     "build_backbone",
+    "conv_bn",
     "load_state_dict_file",
 ]
 
@@ -50,10 +57,53 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 LEVELS = ("res1", "res2", "res3", "res4", "res5")
 
 
+def _inference(module: nn.Module) -> bool:
+    """Whether ``module`` runs for inference only: eval mode and autograd off."""
+    return not module.training and not torch.is_grad_enabled()
+
+
+def _folded(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weight ``(C_out, C_in, k, k)`` (channels-last) and bias ``(C_out,)`` of ``bn(conv(·))`` in eval mode,
+    folded in float64: ``w·s``, ``β + (b − μ)·s`` with ``s = γ / sqrt(σ² + ε)``; cached on ``bn``."""
+    mean, var = bn.running_mean, bn.running_var
+    if mean is None or var is None:
+        raise ValueError("BatchNorm without running statistics cannot be folded")
+    tensors = [conv.weight, mean, var]
+    tensors += [t for t in (conv.bias, bn.weight, bn.bias) if t is not None]
+    key = tuple(v for t in tensors for v in (t.data_ptr(), t._version))
+    hit = getattr(bn, "_folded_cache", None)
+    if hit is not None and hit[0] == key:
+        return hit[1], hit[2]
+    scale = (var.double() + bn.eps).rsqrt()
+    if bn.weight is not None:
+        scale = scale * bn.weight.double()
+    shift = -mean.double() * scale
+    if conv.bias is not None:
+        shift = shift + conv.bias.double() * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias.double()
+    w = (conv.weight.double() * scale[:, None, None, None]).to(conv.weight.dtype)
+    w = w.contiguous(memory_format=torch.channels_last)
+    b = shift.to(conv.weight.dtype)
+    bn._folded_cache = (key, w, b)  # type: ignore[assignment]
+    return w, b
+
+
+def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: torch.Tensor) -> torch.Tensor:
+    """``bn(conv(x))``; for inference (:func:`_inference`) one convolution with the BatchNorm folded in."""
+    if not (_inference(bn) and _inference(conv)):
+        out: torch.Tensor = bn(conv(x))
+        return out
+    w, b = _folded(conv, bn)
+    return F.conv2d(x, w, b, conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
 class Backbone(nn.Module, abc.ABC):
     """Base: normalises the input and returns ``{resK: (B, C_K, H/2^K, W/2^K)}`` up to ``top_level``."""
 
     channels: tuple[int, int, int, int, int]
+    channels_last: bool = False
+    """Run channels-last (NHWC) for inference."""
 
     def __init__(self, mean: tuple[float, float, float], std: tuple[float, float, float]) -> None:
         super().__init__()
@@ -75,7 +125,10 @@ class Backbone(nn.Module, abc.ABC):
     def forward(
         self, rgb: torch.Tensor, top_level: str = "res5", bottom_level: str = "res1"
     ) -> dict[str, torch.Tensor]:
-        return self.features(self.normalize(rgb), top_level, bottom_level)
+        x = self.normalize(rgb)
+        if self.channels_last and _inference(self):
+            x = x.contiguous(memory_format=torch.channels_last)
+        return self.features(x, top_level, bottom_level)
 
     def truncate(self, top_level: str) -> None:
         """Drop the stages above ``top_level`` (never computed; unused parameters would break DDP)."""
@@ -137,15 +190,21 @@ class _ClipBottleneck(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # ReLU and the residual sum in place: the same values, fewer live activations (the trunk is frozen,
         # so no gradient needs the tensors overwritten)
-        out = F.relu(self.bn1(self.conv1(x)), inplace=True)
-        out = F.relu(self.bn2(self.conv2(out)), inplace=True)
-        out = self.bn3(self.conv3(self.avgpool(out)))
-        out += x if self.downsample is None else self.downsample(x)
+        out = F.relu(conv_bn(self.conv1, self.bn1, x), inplace=True)
+        out = F.relu(conv_bn(self.conv2, self.bn2, out), inplace=True)
+        out = conv_bn(self.conv3, self.bn3, self.avgpool(out))
+        if self.downsample is None:
+            out += x
+        else:
+            pool, conv, bn = self.downsample
+            out += conv_bn(cast(nn.Conv2d, conv), cast(nn.BatchNorm2d, bn), pool(x))
         return F.relu(out, inplace=True)
 
 
 class ClipResNet(Backbone):
     """CLIP's ModifiedResNet visual trunk without the attention pool (RN50 by default)."""
+
+    channels_last = True
 
     def __init__(self, layers: tuple[int, int, int, int] = (3, 4, 6, 3), width: int = 64) -> None:
         super().__init__(CLIP_MEAN, CLIP_STD)
@@ -173,14 +232,26 @@ class ClipResNet(Backbone):
     def features(
         self, x: torch.Tensor, top_level: str, bottom_level: str = "res1"
     ) -> dict[str, torch.Tensor]:
-        x = F.relu(self.bn1(self.conv1(x)), inplace=True)
-        x = F.relu(self.bn2(self.conv2(x)), inplace=True)
-        out = {"res1": F.relu(self.bn3(self.conv3(x)), inplace=True)}
+        x = F.relu(conv_bn(self.conv1, self.bn1, x), inplace=True)
+        x = F.relu(conv_bn(self.conv2, self.bn2, x), inplace=True)
+        out = {"res1": F.relu(conv_bn(self.conv3, self.bn3, x), inplace=True)}
         x = self.avgpool(out["res1"])
         return _run_layers(self, x, out, top_level, bottom_level)
 
 
 # ---- torchvision-layout ResNet ------------------------------------------------------------------------
+
+
+def _identity(downsample: nn.Module | None, x: torch.Tensor) -> torch.Tensor:
+    """The shortcut of a torchvision block: ``x``, or its ``Sequential(conv, bn)`` projection."""
+    if downsample is None:
+        return x
+    if isinstance(downsample, nn.Sequential) and len(downsample) == 2:
+        conv, bn = downsample
+        if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+            return conv_bn(conv, bn, x)
+    out: torch.Tensor = downsample(x)
+    return out
 
 
 class _BasicBlock(nn.Module):
@@ -197,10 +268,9 @@ class _BasicBlock(nn.Module):
         self.downsample = downsample
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = F.relu(self.bn1(self.conv1(x)))
-        out = self.bn2(self.conv2(out))
-        identity = x if self.downsample is None else self.downsample(x)
-        return F.relu(out + identity)
+        out = F.relu(conv_bn(self.conv1, self.bn1, x))
+        out = conv_bn(self.conv2, self.bn2, out)
+        return F.relu(out + _identity(self.downsample, x))
 
 
 class _Bottleneck(nn.Module):
@@ -219,15 +289,16 @@ class _Bottleneck(nn.Module):
         self.downsample = downsample
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = F.relu(self.bn1(self.conv1(x)))
-        out = F.relu(self.bn2(self.conv2(out)))
-        out = self.bn3(self.conv3(out))
-        identity = x if self.downsample is None else self.downsample(x)
-        return F.relu(out + identity)
+        out = F.relu(conv_bn(self.conv1, self.bn1, x))
+        out = F.relu(conv_bn(self.conv2, self.bn2, out))
+        out = conv_bn(self.conv3, self.bn3, out)
+        return F.relu(out + _identity(self.downsample, x))
 
 
 class TorchvisionResNet(Backbone):
     """ResNet-18 or ResNet-50 with torchvision's module names (``conv1``, ``layer1.0.conv1``, ...)."""
+
+    channels_last = True
 
     def __init__(self, depth: int) -> None:
         super().__init__(IMAGENET_MEAN, IMAGENET_STD)
@@ -269,7 +340,7 @@ class TorchvisionResNet(Backbone):
     def features(
         self, x: torch.Tensor, top_level: str, bottom_level: str = "res1"
     ) -> dict[str, torch.Tensor]:
-        out = {"res1": F.relu(self.bn1(self.conv1(x)))}
+        out = {"res1": F.relu(conv_bn(self.conv1, self.bn1, x))}
         x = self.maxpool(out["res1"])
         return _run_layers(self, x, out, top_level, bottom_level)
 

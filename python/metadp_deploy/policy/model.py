@@ -38,6 +38,7 @@ from metadp_deploy.policy.attention import (
     RelativeAttentionLayer,
     Rope,
     RotaryPositionEncoding3D,
+    pack_rope,
     sinusoidal_embedding,
 )
 from metadp_deploy.policy.backbones import build_backbone
@@ -61,8 +62,8 @@ class SceneContext:
     """Everything the denoising head needs from one observation batch (all on the model's device).
 
     Attributes:
-        feats / pos / rope / mask: scene tokens ``(B, N, F)``, xyz ``(B, N, 3)``, rotary code, validity
-            ``(B, N)`` (None: all valid).
+        feats / pos / rope / mask: scene tokens ``(B, N, F)``, xyz ``(B, N, 3)``, rotary code (packed head
+            layout, ``(B, N, P)`` each), validity ``(B, N)`` (None: all valid).
         fps_feats / fps_rope / fps_mask: the ``K`` sampled tokens, their rotary code and validity.
         lang / lang_mask: projected language tokens ``(B, L, F)`` and mask (None: no padding).
         ee: the current-EE token ``(B, 1, F)``, or None without it.
@@ -202,6 +203,11 @@ class MetaDPModel(nn.Module):
 
     # ---- encoding ---------------------------------------------------------------------------------
 
+    def _rope(self, xyz: torch.Tensor) -> Rope:
+        """Rotary code of ``xyz (B, N, 3)`` in the packed head layout of the attention layers
+        (:func:`~metadp_deploy.policy.attention.pack_rope`), ``(B, N, P)`` each."""
+        return pack_rope(self.rope(xyz), self.cfg.width, self.cfg.heads)
+
     def encode(
         self,
         rgb: torch.Tensor,
@@ -230,11 +236,11 @@ class MetaDPModel(nn.Module):
         for layer in self.vl_layers:
             vl = cast(LanguageAttentionLayer, layer)
             feats = vl(feats, vl.attn.project_kv(lang_f, None), lang_mask)
-        rope = self.rope(pos)
+        rope = self._rope(pos)
         ee = None
         if self.ee_query is not None:
             ee = self.ee_query.expand(feats.shape[0], 1, -1)
-            ee_rope = self.rope(ee_pos[:, None])
+            ee_rope = self._rope(ee_pos[:, None])
             for attn_m, ffn in zip(self.ee_attn, self.ee_ffn, strict=True):
                 attn = cast(RelativeAttentionLayer, attn_m)
                 ee = ffn(attn(ee, attn.attn.project_kv(feats, rope), ee_rope, None, mask))
@@ -243,6 +249,7 @@ class MetaDPModel(nn.Module):
         idx, fps_mask = farthest_point_sample(space, k, mask)
         gather = idx[..., None].expand(-1, -1, feats.shape[-1])
         fps_feats = torch.gather(feats, 1, gather)
+        gather = idx[..., None].expand(-1, -1, rope[0].shape[-1])
         fps_rope = (torch.gather(rope[0], 1, gather), torch.gather(rope[1], 1, gather))
         return SceneContext(
             feats=feats,
@@ -308,7 +315,7 @@ class MetaDPModel(nn.Module):
         """
         use_cache = ctx.cached and not naive
         traj = self.traj_encoder(x_t)[:, None]
-        traj_rope = self.rope(x_t[:, None, :3])
+        traj_rope = self._rope(x_t[:, None, :3])
         lang_kv = (
             ctx.lang_kv
             if use_cache and ctx.lang_kv is not None
