@@ -115,7 +115,7 @@ def test_folded_channels_last_backbone_equals_the_layers(name: str) -> None:
         want = {k: v.detach() for k, v in net(x, "res5").items()}
     with torch.inference_mode():
         got = net(x, "res5")
-        again = net(x, "res5")  # cached folded weights
+        again = net(x, "res5")  # deterministic
     assert sorted(got) == sorted(want)
     for level, ref in want.items():
         scale = float(ref.abs().max())

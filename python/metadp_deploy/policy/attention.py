@@ -16,6 +16,7 @@ denoising step and can be cached across steps (:meth:`RotaryAttention.project_kv
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -250,11 +251,17 @@ class RotaryAttention(nn.Module):
 
 
 def pack_index(width: int, heads: int) -> torch.Tensor:
-    """``(F,)`` int64: where channel ``c`` of the width layout sits in the packed head layout,
+    """``(F,)`` int64 (CPU): where channel ``c`` of the width layout sits in the packed head layout,
     ``(c // d)·d' + c % d`` (see :class:`RotaryAttention`)."""
-    d = width // heads
-    c = torch.arange(width)
-    return (c // d) * padded_head_dim(d) + c % d
+    return _pack_index(width, heads).clone()
+
+
+@functools.cache
+def _pack_index(width: int, heads: int) -> torch.Tensor:
+    with torch.inference_mode(False):  # a normal tensor, whichever mode the first call runs in
+        d = width // heads
+        c = torch.arange(width)
+        return (c // d) * padded_head_dim(d) + c % d
 
 
 def pack_rope(rope: Rope, width: int, heads: int) -> Rope:
@@ -266,7 +273,7 @@ def pack_rope(rope: Rope, width: int, heads: int) -> Rope:
         return rope
     if cos.shape[-1] != width:
         raise ValueError(f"rope: expected a last dimension of {width} or {p}, got {tuple(cos.shape)}")
-    idx = pack_index(width, heads).to(cos.device)
+    idx = _pack_index(width, heads).to(cos.device)
     shape = (*cos.shape[:-1], p)
     return (
         cos.new_zeros(shape).index_copy(-1, idx, cos),

@@ -3,9 +3,9 @@
 All take RGB ``(B, 3, H, W)`` float in [0, 1] and normalise it themselves. Level ``resK`` has stride ``2^K``.
 
 Inference (eval mode, autograd off; a frozen trunk always runs so): each convolution followed by a
-BatchNorm runs as one convolution with the BatchNorm folded in (weights cached against the parameters'
-versions), and the ResNets run channels-last (NHWC), which oneDNN's CPU convolutions prefer; the returned
-maps are then channels-last too. Same values up to float rounding; training runs the layers as written.
+BatchNorm runs as one convolution with the BatchNorm folded in, and the ResNets run channels-last (NHWC),
+which oneDNN's CPU convolutions prefer; the returned maps are then channels-last too. Same values up to
+float rounding; training runs the layers as written.
 
 - :class:`ClipResNet`: CLIP's ``ModifiedResNet`` trunk (RN50: layers 3-4-6-3, width 64; a 3-conv stem,
   anti-aliased strided convolutions by average pooling), CLIP normalisation. Parameter names equal those
@@ -63,17 +63,15 @@ def _inference(module: nn.Module) -> bool:
 
 
 def _folded(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weight ``(C_out, C_in, k, k)`` (channels-last) and bias ``(C_out,)`` of ``bn(conv(·))`` in eval mode,
-    folded in float64: ``w·s``, ``β + (b − μ)·s`` with ``s = γ / sqrt(σ² + ε)``; cached on ``bn``."""
+    """Weight ``(C_out, C_in, k, k)`` and bias ``(C_out,)`` of ``bn(conv(·))`` in eval mode: ``w·s`` and
+    ``β + (b − μ)·s`` with ``s = γ / sqrt(σ² + ε)``, the per-channel factors in float64.
+
+    Built per call and not cached: a cache would hold a second copy of the trunk's weights (about 90 MB
+    for RN50), and scaling them costs a fraction of the BatchNorm passes over the activations it saves.
+    """
     mean, var = bn.running_mean, bn.running_var
     if mean is None or var is None:
         raise ValueError("BatchNorm without running statistics cannot be folded")
-    tensors = [conv.weight, mean, var]
-    tensors += [t for t in (conv.bias, bn.weight, bn.bias) if t is not None]
-    key = tuple(v for t in tensors for v in (t.data_ptr(), t._version))
-    hit = getattr(bn, "_folded_cache", None)
-    if hit is not None and hit[0] == key:
-        return hit[1], hit[2]
     scale = (var.double() + bn.eps).rsqrt()
     if bn.weight is not None:
         scale = scale * bn.weight.double()
@@ -82,11 +80,8 @@ def _folded(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Te
         shift = shift + conv.bias.double() * scale
     if bn.bias is not None:
         shift = shift + bn.bias.double()
-    w = (conv.weight.double() * scale[:, None, None, None]).to(conv.weight.dtype)
-    w = w.contiguous(memory_format=torch.channels_last)
-    b = shift.to(conv.weight.dtype)
-    bn._folded_cache = (key, w, b)  # type: ignore[assignment]
-    return w, b
+    dtype = conv.weight.dtype
+    return conv.weight * scale.to(dtype)[:, None, None, None], shift.to(dtype)
 
 
 def conv_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d, x: torch.Tensor) -> torch.Tensor:
