@@ -7,7 +7,6 @@ import json
 import re
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
 
@@ -284,21 +283,24 @@ def test_a_native_storm_holds_the_motion(emu: UREmulator) -> None:
         robot.servo_trajectory(times, path)
         stream = robot.servo_stream
         assert isinstance(stream, NativeServoStream)
-        stop = threading.Event()
+        # From now on the realtime server sends every second frame together with the one before it (two
+        # frames in one send, on the real socket): the stream sees a batch, a late cycle, every 2 periods.
+        listeners = emu.controller.frame_listeners
+        at = next(i for i, fn in enumerate(listeners) if getattr(fn, "__name__", "") == "broadcast")
+        send = listeners[at]
+        held: list[bytes] = []
 
-        def stall_emulator() -> None:  # the emulator's clock thread waits for the GIL: frames pile up
-            while not stop.is_set():
-                sum(i * i for i in range(200_000))
+        def in_pairs(frame: bytes) -> None:
+            held.append(frame)
+            if len(held) == 2:
+                send(b"".join(held))
+                held.clear()
 
-        threads = [threading.Thread(target=stall_emulator, daemon=True) for _ in range(3)]
-        for t in threads:
-            t.start()
+        listeners[at] = in_pairs
         try:
             assert wait_for(lambda: stream.fault is not None, 5.0), stream.stats
         finally:
-            stop.set()
-            for t in threads:
-                t.join()
+            listeners[at] = send
         assert "storm" in str(stream.fault)
         assert robot.trajectory_progress is None
         assert stream.stats["late_cycles"] >= 3
