@@ -58,7 +58,8 @@ def _calibrate(
         raise
 
 
-@pytest.mark.parametrize("mode", ["eye-to-hand", "eye-in-hand"])
+# eye-in-hand runs with the slow tests (the same solver and checks; keeps the default selection under 10 min)
+@pytest.mark.parametrize("mode", ["eye-to-hand", pytest.param("eye-in-hand", marks=pytest.mark.slow)])
 def test_twin_calibration_accuracy_25_poses(mode: Mode, tmp_path: Path) -> None:
     scene, captured, solution, intr = _calibrate(mode, seed=0)
     try:

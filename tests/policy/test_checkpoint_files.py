@@ -112,6 +112,7 @@ def test_tiny_preset_on_an_episode_store_is_a_usage_error(
     assert "synthetic data only" in caplog.text
 
 
+@pytest.mark.slow  # loads and samples the shipped checkpoint for every label
 def test_meta_picture_of_the_shipped_checkpoint(tmp_path: Path) -> None:
     """The control module's outputs per label differ (the labels count) and the picture is written."""
     import numpy as np

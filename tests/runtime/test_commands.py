@@ -34,6 +34,7 @@ def test_run_json_summary_and_recording(capsys: pytest.CaptureFixture[str], tmp_
 
 
 @pytest.mark.sim
+@pytest.mark.slow  # 3 runs of episodes; eval's artefacts and resume stay in the default selection
 def test_eval_reports_runs_median_and_the_distance_from_the_expert(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
