@@ -48,6 +48,11 @@ The twin run sets it while its arm is idle, so how long the policy computes does
 
 **Missed periods**: in a servoj stream, each cycle between the end of one call's commanded time and the next
 call is counted as missed (:attr:`ControllerStats.missed_servo_cycles`); a stream that simply ends is not.
+A real controller's program thread never misses a cycle; this emulator's can, on a loaded host, and the host
+has meanwhile sent one message per frame, which would then wait in the socket and run one cycle late each,
+for the rest of the stream. So (real-time clock) after a gap of k cycles the next k servoj calls (at most
+:data:`MAX_CATCH_UP`) return without waiting for a cycle: the queued setpoints are taken in the cycle the
+program is in, the newest last, as a controller that had not fallen behind would have run them.
 """
 
 from __future__ import annotations
@@ -106,6 +111,8 @@ PROGRAM_END_DECEL = 4.0
 LOCKSTEP_READ_TIMEOUT_FLOOR = 2.0
 #: Tolerance on speed limits before a protective stop (numerical round-off of fixed-point setpoints).
 SPEED_TOLERANCE = 1.02
+#: Most servoj calls that return without waiting for a cycle once the program fell behind ("Missed periods")
+MAX_CATCH_UP = 50
 
 
 @dataclasses.dataclass
@@ -257,6 +264,7 @@ class Controller:
         # the current one means the thread is ready for the next cycle); whether the program streams
         self._waiting: dict[int, int] = {}
         self._streaming = False
+        self._catch_up = 0  # servoj calls that return at once: the program is that many cycles behind
         #: lock-step: also wait (up to ``gate_timeout`` s) until this returns True before a streaming cycle
         self.lockstep_gate: Callable[[], bool] | None = None
         self.gate_timeout = 2.0
@@ -881,6 +889,7 @@ class Controller:
                 gap = self._cycle - (m.registered_cycle + m.cycles)
                 if gap > 0:
                     self._stats.missed_servo_cycles += gap
+                    self._catch_up = min(gap, MAX_CATCH_UP)
             else:
                 start = prev
             n = max(1, round(t / self.period))
@@ -895,6 +904,11 @@ class Controller:
                 cycles=n,
                 changed_at=changed_at,
             )
+            if self._catch_up > 0 and not self.lockstep:
+                # the program fell behind: the messages the host sent meanwhile are queued, and a controller
+                # that never misses would have run them already; this call does not wait for a cycle
+                self._catch_up -= 1
+                return
         self._wait_cycles(n, halt)
 
     def speedj(self, qd: list[float], a: float, t: float | None, halt: threading.Event) -> None:
