@@ -426,7 +426,9 @@ def test_jog_and_freedrive(emulate_ur3: Any) -> None:
             time.sleep(0.5)
             assert ctrl.jogStop()
             assert wait_for(ctrl.isSteady, 2)
-            assert 0.005 < recv.getActualTCPPose()[2] - z0 < 0.012  # ~0.5 s at 2 cm/s, with the ramps
+            # ~0.5 s at 2 cm/s with the ramps: up to 10 mm; an e-Series emulator that cannot keep its 500 Hz
+            # on a slow host (4.4 mm measured on an idle 2.0 GHz Xeon) runs fewer cycles in the 0.5 s
+            assert 0.002 < recv.getActualTCPPose()[2] - z0 < 0.012
             assert ctrl.getFreedriveStatus() == 0
             assert ctrl.freedriveMode()
             assert ctrl.getFreedriveStatus() == 1
