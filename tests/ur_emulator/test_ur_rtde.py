@@ -159,10 +159,14 @@ def _stream_servoj(emu: Any, period: float, seconds: float) -> tuple[np.ndarray,
             sent.append(q)
             seen.append(recv.getActualQ())
             ctrl.waitPeriod(t_start)
-        for _ in range(round(0.5 / period)):  # hold the last setpoint: the servo settles on it
+        # hold the last setpoint: the servo settles on it (within 0.5 s on an idle host; up to 2 s allowed,
+        # as the Python emulator runs fewer cycles a second on a loaded one)
+        for _ in range(round(2.0 / period)):
             t_start = ctrl.initPeriod()
             assert ctrl.servoJ(list(sent[-1]), 0.5, 0.5, period, 0.1, 300)
             ctrl.waitPeriod(t_start)
+            if np.max(np.abs(np.array(recv.getActualQ()) - sent[-1])) < 1e-3:
+                break
         assert np.max(np.abs(np.array(recv.getActualQ()) - sent[-1])) < 1e-3
         assert ctrl.servoStop(4.0)
         assert wait_for(ctrl.isSteady, 3)
