@@ -6,7 +6,9 @@ mode (``block``: wait on the socket; ``fifo``: the same with SCHED_FIFO 50; ``sp
 :class:`metadp_deploy.robots.ur.UR3` for ``--seconds`` and reports:
 
 - lateness: setpoint send time minus the emulator's send time of the frame it answers (both CLOCK_MONOTONIC,
-  the emulator stamps its send time into the frame's ``test_value``), p50 / p99 / max;
+  the emulator stamps its send time into the frame's ``test_value``), p50 / p99 / max; split into delivery
+  (emulator send → the host's servo thread awake with the frame: loopback and scheduling, which the stream
+  cannot shorten) and processing (awake → setpoint sent: parse, setpoint, send, the stream's own cost);
 - period jitter: |send interval − period|, p99 / max;
 - missed periods: host side (frames that arrived while the thread was late, so a period got no fresh
   setpoint) and controller side (servoj cycles without a new setpoint, counted by the emulator);
@@ -246,6 +248,10 @@ def _run_case(
     period = 0.008 if version.startswith("3") else 0.002
     send = log["send"]
     lateness = send - log["frame_time"]
+    # lateness = delivery (the emulator's send → the host's wake-up with the frame: loopback, scheduling) +
+    # processing (wake-up → setpoint sent: parse, setpoint, send; what the stream itself costs)
+    delivery = log["recv"] - log["frame_time"]
+    processing = send - log["recv"]
     intervals = np.diff(send[np.isfinite(send)])
     jitter = np.abs(intervals - period)
     host_missed = int(np.nansum(log["batch"] - 1) + np.sum(~np.isfinite(send)))
@@ -263,6 +269,8 @@ def _run_case(
         "cycles": int(send.size),
         "loadavg_1min_before": loadavg,
         "lateness_ms": {k_: v * 1e3 if k_ != "n" else v for k_, v in percentiles(lateness).items()},
+        "delivery_ms": {k_: v * 1e3 if k_ != "n" else v for k_, v in percentiles(delivery).items()},
+        "processing_ms": {k_: v * 1e3 if k_ != "n" else v for k_, v in percentiles(processing).items()},
         "jitter_ms": {k_: v * 1e3 if k_ != "n" else v for k_, v in percentiles(jitter).items()},
         "latency_ms": {k_: v * 1e3 if k_ != "n" else v for k_, v in percentiles(log["latency"]).items()},
         "host_missed_periods": host_missed,
@@ -274,10 +282,11 @@ def _run_case(
 
 
 def side_row(r: dict[str, Any]) -> str:
-    la = r["lateness_ms"]
+    la, de, pr = r["lateness_ms"], r["delivery_ms"], r["processing_ms"]
     infer = f"{r['inference_passes_per_s']:.1f}/s" if r["inference_threads"] else "–"
     return (
         f"| {r['stream']} | {r['mode']} | {infer} | {la['p50']:.3f} / {la['p99']:.3f} / {la['max']:.2f} | "
+        f"{de['p50']:.3f} / {de['p99']:.3f} | {pr['p50']:.3f} / {pr['p99']:.3f} | "
         f"{r['jitter_ms']['p99']:.3f} | {r['host_missed_periods']} | {r['controller_missed_servo_cycles']} "
         f"/ {r['controller_cycles']} | {r['loadavg_1min_before']:.1f} |"
         + (f" ABORTED {r['aborted']}" if r["aborted"] else "")
@@ -285,8 +294,9 @@ def side_row(r: dict[str, Any]) -> str:
 
 
 SIDE_HEADER = (
-    "| stream | mode | inference | lateness p50/p99/max ms | jitter p99 ms | host missed | ctrl missed / "
-    "cycles | loadavg |\n|---|---|---|---|---|---|---|---|"
+    "| stream | mode | inference | lateness p50/p99/max ms | delivery p50/p99 ms | processing p50/p99 ms | "
+    "jitter p99 ms | host missed | ctrl missed / cycles | loadavg |\n"
+    "|---|---|---|---|---|---|---|---|---|---|"
 )
 
 

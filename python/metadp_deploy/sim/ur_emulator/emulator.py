@@ -198,7 +198,8 @@ class UREmulator:
                 self._servers.clear()
                 raise
             ctl = self.controller
-            ctl.frame_listeners.append(self._servers["realtime"].broadcast)
+            realtime = self._servers["realtime"]
+            ctl.frame_listeners.append(lambda frame: realtime.broadcast(frames.stamp_send_time(frame)))
             rtde = self._servers["rtde"]
             if isinstance(rtde, RtdeServer):
                 ctl.frame_listeners.append(lambda _frame: rtde.publish(ctl.last_sample()))

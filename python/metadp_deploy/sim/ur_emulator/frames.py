@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import dataclasses
 import struct
+import time
 
 import numpy as np
 from numpy.typing import NDArray
 
 from metadp_deploy.motion.ik import DHParameters
-from metadp_deploy.robots.ur.realtime import expected_frame_length
+from metadp_deploy.robots.ur.realtime import expected_frame_length, field_offset
 
 __all__ = [
     "RealtimeSample",
@@ -21,7 +22,10 @@ __all__ = [
     "build_robot_state_message",
     "build_text_message",
     "build_version_message",
+    "stamp_send_time",
 ]
+
+_TEST_VALUE = field_offset("test_value")
 
 
 @dataclasses.dataclass
@@ -64,7 +68,7 @@ def build_realtime_frame(s: RealtimeSample, version: tuple[int, int]) -> bytes:
     d[85] = 0.0  # digital inputs: 0 reads the same as a double or as raw int64 bits
     d[86:92] = 35.0  # motor temperatures, °C
     d[92] = 0.0005  # controller_timer
-    d[93] = s.send_time  # test_value (UR-internal): the emulator's CLOCK_MONOTONIC send time
+    d[93] = s.send_time  # test_value (UR-internal): CLOCK_MONOTONIC; restamped at the send (stamp_send_time)
     d[94] = s.robot_mode
     d[95:101] = s.joint_mode
     d[101] = s.safety_mode
@@ -79,6 +83,18 @@ def build_realtime_frame(s: RealtimeSample, version: tuple[int, int]) -> bytes:
         d[132:135] = s.elbow_position
     d[138] = s.safety_mode
     return struct.pack(">i", length) + d[:n].astype(">f8").tobytes()
+
+
+def stamp_send_time(frame: bytes) -> bytes:
+    """``frame`` with its ``test_value`` set to ``time.monotonic()`` now, right before it is sent.
+
+    The realtime server stamps each frame this way, so a client's lateness (its setpoint's send time minus
+    this stamp) starts at the send and not at the control cycle that built the frame. A frame too short to
+    carry ``test_value`` (an empty frame of a failed cycle) is returned as it is.
+    """
+    if len(frame) < _TEST_VALUE + 8:
+        return frame
+    return frame[:_TEST_VALUE] + struct.pack(">d", time.monotonic()) + frame[_TEST_VALUE + 8 :]
 
 
 def _message(kind: int, body: bytes) -> bytes:
