@@ -11,7 +11,10 @@ mode (``block``: wait on the socket; ``fifo``: the same with SCHED_FIFO 50; ``sp
   cannot shorten) and processing (awake → setpoint sent: parse, setpoint, send, the stream's own cost);
 - period jitter: |send interval − period|, p99 / max;
 - missed periods: host side (frames that arrived while the thread was late, so a period got no fresh
-  setpoint) and controller side (servoj cycles without a new setpoint, counted by the emulator);
+  setpoint) and controller side (servoj cycles without a new setpoint, counted by the emulator); with
+  ``--side-by-side`` also the emulator's close frames (frames it sent less than half a period after the
+  previous one, after a late cycle of its own: the host then reads two frames in one wake-up however fast it
+  is);
 - latency from ``servo_joints()`` (a new target reaching the driver) to the first setpoint that carries it,
   for a loop that calls ``wait_state`` then ``servo_joints`` (the target rides the next frame) and for a
   planner in the servo thread (``set_servo_callback``: same frame).
@@ -277,6 +280,7 @@ def _run_case(
         "controller_missed_servo_cycles": int(ctl_stats["missed_servo_cycles"]),
         "controller_cycles": int(ctl_stats["cycles"]),
         "controller_overruns": int(ctl_stats["overruns"]),
+        "controller_close_frames": int(ctl_stats["close_frames"]),
         "aborted": aborted,
     }
 
@@ -287,7 +291,8 @@ def side_row(r: dict[str, Any]) -> str:
     return (
         f"| {r['stream']} | {r['mode']} | {infer} | {la['p50']:.3f} / {la['p99']:.3f} / {la['max']:.2f} | "
         f"{de['p50']:.3f} / {de['p99']:.3f} | {pr['p50']:.3f} / {pr['p99']:.3f} | "
-        f"{r['jitter_ms']['p99']:.3f} | {r['host_missed_periods']} | {r['controller_missed_servo_cycles']} "
+        f"{r['jitter_ms']['p99']:.3f} | {r['host_missed_periods']} ({r['controller_close_frames']}) | "
+        f"{r['controller_missed_servo_cycles']} "
         f"/ {r['controller_cycles']} | {r['loadavg_1min_before']:.1f} |"
         + (f" ABORTED {r['aborted']}" if r["aborted"] else "")
     )
@@ -295,7 +300,7 @@ def side_row(r: dict[str, Any]) -> str:
 
 SIDE_HEADER = (
     "| stream | mode | inference | lateness p50/p99/max ms | delivery p50/p99 ms | processing p50/p99 ms | "
-    "jitter p99 ms | host missed | ctrl missed / cycles | loadavg |\n"
+    "jitter p99 ms | host missed (emulator close frames) | ctrl missed / cycles | loadavg |\n"
     "|---|---|---|---|---|---|---|---|---|---|"
 )
 

@@ -33,3 +33,18 @@ def test_realtime_frames_are_stamped_at_the_send() -> None:
     off = field_offset("test_value")
     assert stamped[:off] == built[:off] and stamped[off + 8 :] == built[off + 8 :]
     assert frames.stamp_send_time(b"") == b""  # the empty frame of a failed cycle stays empty
+
+
+def test_a_late_cycle_counts_a_close_frame() -> None:
+    """A cycle held up for 1.5 periods sends its frame less than half a period before the next one."""
+    from metadp_deploy.sim.ur_emulator import EmulatorConfig, EmulatorPorts, UREmulator
+
+    with UREmulator(EmulatorConfig(ports=EmulatorPorts.free(), plant="kinematic")) as emu:
+        ctl = emu.controller
+        time.sleep(0.2)
+        before = ctl.stats().close_frames
+        for _ in range(5):
+            with ctl._cond:  # the clock's next cycle waits for this lock
+                time.sleep(1.5 * ctl.period)
+            time.sleep(10 * ctl.period)
+        assert ctl.stats().close_frames >= before + 1

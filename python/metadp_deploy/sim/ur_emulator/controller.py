@@ -117,10 +117,15 @@ MAX_CATCH_UP = 50
 
 @dataclasses.dataclass
 class ControllerStats:
-    """Counters of the control clock (read with :meth:`Controller.stats`)."""
+    """Counters of the control clock (read with :meth:`Controller.stats`).
+
+    ``overruns`` counts the cycles the clock skipped; ``close_frames`` the realtime frames sent less than half
+    a period after the previous one (a late cycle caught up: a client wakes once for two frames).
+    """
 
     cycles: int = 0
     overruns: int = 0
+    close_frames: int = 0
     servo_cycles: int = 0
     missed_servo_cycles: int = 0
     servoj_calls: int = 0
@@ -334,6 +339,7 @@ class Controller:
             except (OSError, AttributeError) as exc:
                 logger.warning("ur emulator: SCHED_FIFO %d refused (%s)", self.realtime_priority, exc)
         deadline = time.monotonic() + self.period
+        last_sent = -math.inf
         while not self._stop.is_set():
             if not (self.lockstep and self._wait_program()):
                 now = time.monotonic()
@@ -348,6 +354,12 @@ class Controller:
                 frame, state_msg = b"", None
             for fn in list(self.frame_listeners):
                 fn(frame)
+            sent = time.monotonic()
+            if not self.lockstep and sent - last_sent < 0.5 * self.period:
+                # a late cycle's frame and the next one went out together: a client sees them as one
+                # wake-up with two frames (a "host missed" period that is the emulator's, not the client's)
+                self._stats.close_frames += 1
+            last_sent = sent
             if state_msg is not None:
                 for fn in list(self.state_listeners):
                     fn(state_msg)
