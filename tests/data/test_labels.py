@@ -104,6 +104,13 @@ go_to = 'grasp'
 """
 
 
+APPROACH = """
+[[tasks.t.approach]]
+{}
+keep = {}
+"""
+
+
 @pytest.mark.parametrize(
     ("text", "match"),
     [
@@ -137,6 +144,15 @@ go_to = 'grasp'
             "after: required key is missing",
         ),
         (GOOD + "[tasks.t.recovery]\nmax_retries = 99\n", "max_retries: expected 0..25, got 99"),
+        (GOOD + APPROACH.format("stage = 'lift'", "['x']"), r"approach\[0\].stage: 'lift' is not one of"),
+        (GOOD + APPROACH.format("stage = 'pull'", "[]"), r"approach\[0\]: keep: expected at least one"),
+        (GOOD + APPROACH.format("stage = 'pull'", "['w']"), r"keep: unknown part\(s\) \['w'\]"),
+        (GOOD + APPROACH.format("stage = 'pull'", "['x', 'x']"), "keep: repeated part"),
+        (GOOD + APPROACH.format("", "['x']"), "stage: required key is missing"),
+        (
+            GOOD + APPROACH.format("stage = 'pull'", "['x']") + APPROACH.format("stage = 'pull'", "['y']"),
+            r"approach\[1\].stage: a second rule for 'pull'",
+        ),
     ],
 )
 def test_invalid_label_files(tmp_path: Path, text: str, match: str) -> None:
@@ -183,3 +199,11 @@ def test_shipped_recovery_rules_use_only_robot_signals() -> None:
     rules = meta.schedule("peg-insertion").recovery.rules
     assert rules, "peg-insertion declares its recovery rules"
     assert all(r.signal in SIGNALS for t in meta.tasks.values() for r in t.recovery.rules)
+
+
+def test_approach_rules_load() -> None:
+    sched = load_meta_labels().schedule("peg-insertion")
+    rule = sched.approach_for("release")
+    assert rule is not None and rule.keep == ("x", "y", "orientation")
+    assert sched.approach_for("grasp") is None
+    assert load_meta_labels().schedule("open_drawer").approach == ()

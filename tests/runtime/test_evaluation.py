@@ -83,6 +83,10 @@ def test_eval_info_resumes_only_with_the_same_settings(tmp_path: Path) -> None:
     assert saved["summary"]["peg-insertion"]["outcomes"] == {"success": 1, "failure": 1}
     with pytest.raises(ValueError, match=r"settings\.policy.*'expert'.*'metadp'"):
         ev.EvalInfo(path, {**settings, "policy": "metadp"})
+    # a file written before the approach setting existed ran without approach rules
+    assert ev.EvalInfo(path, {**settings, "approach": False}).done("peg-insertion", 0) == {1000, 1001}
+    with pytest.raises(ValueError, match=r"settings\.approach.*False.*True"):
+        ev.EvalInfo(path, {**settings, "approach": True})
     path.write_text("{not json")
     with pytest.raises(ValueError, match=r"not a readable eval_info\.json"):
         ev.EvalInfo(path, settings)

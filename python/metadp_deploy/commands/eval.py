@@ -73,6 +73,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     options.add_force(parser, "an existing --report folder")
     options.add_recovery(parser)
+    options.add_approach(parser)
     parser.add_argument(
         "--realtime",
         action="store_true",
@@ -179,6 +180,7 @@ def main(args: argparse.Namespace) -> int:
                     episode=EpisodeConfig(steps=args.denoise_steps),
                     backend=backend,
                     recovery=args.recovery,
+                    approach=args.approach,
                     realtime=args.realtime,
                     frames=info is not None and args.videos != "none",
                 )

@@ -94,6 +94,16 @@ def add_recovery(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_approach(parser: argparse.ArgumentParser) -> None:
+    """``--approach``: follow the task's approach rules (off by default)."""
+    parser.add_argument(
+        "--approach",
+        action="store_true",
+        help="follow the task's approach rules (meta_labels.toml: a stage's keypose keeps parts of the TCP "
+        "pose it starts from, e.g. peg-insertion's release goes straight down where pre-release arrived)",
+    )
+
+
 def add_seed(parser: argparse.ArgumentParser, default: int, what: str) -> None:
     """``--seed`` with its default and what it seeds."""
     parser.add_argument("--seed", type=int, default=default, help=f"{what} (default {default})")

@@ -72,6 +72,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="twin: pace it by the wall clock (default: lock-step, the same seed gives the same episode)",
     )
     options.add_recovery(parser)
+    options.add_approach(parser)
     parser.add_argument(
         "--backend",
         choices=("emulator", "direct"),
@@ -294,6 +295,7 @@ def hardware_config(args: argparse.Namespace, file: Any = None) -> Any:
             episode=EpisodeConfig(max_keyposes=args.max_keyposes, steps=args.denoise_steps),
             on_estop=args.on_estop,
             recovery=args.recovery,
+            approach=args.approach,
         ),
     )
 
@@ -402,6 +404,7 @@ def main(args: argparse.Namespace) -> int:
             episode=EpisodeConfig(max_keyposes=args.max_keyposes, steps=args.denoise_steps),
             realtime=args.realtime,
             recovery=args.recovery,
+            approach=args.approach,
             backend=args.backend,
             gui=args.gui,
             auto_unlock=args.auto_unlock,

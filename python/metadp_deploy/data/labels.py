@@ -10,6 +10,10 @@ over signals a real robot measures (gripper width, TCP height, how far the stage
 error) send the schedule back (or on) to another stage, up to ``max_retries`` times per episode. They are
 followed by the episode runner on the twin and on a real arm, and never read twin ground truth.
 
+A task may declare approach rules (:class:`ApproachRule`): the predicted keypose of a stage keeps some
+coordinates of the TCP pose where the previous stage arrived, e.g. an insertion that goes straight down the
+axis the pre-release keypose reached. They are followed with ``run/eval --approach``.
+
 Example::
 
     meta = load_meta_labels()
@@ -29,11 +33,16 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 from metadp_deploy.config import ConfigError, from_dict
 from metadp_deploy.data.episode import Episode
 
 __all__ = [
+    "APPROACH_KEEP",
     "SIGNALS",
+    "ApproachRule",
     "LabelError",
     "LabelSchedule",
     "MetaLabels",
@@ -51,6 +60,10 @@ Source = Literal["twin", "real", "rlbench"]
 #: height at the previous arrival minus now: how far this stage went down), ``z_error`` (TCP height minus
 #: the target's: above the target when positive) and ``position_error`` (arrived pose to target).
 SIGNALS = ("gripper_width", "tcp_z", "descent", "z_error", "position_error")
+
+
+#: What an approach rule may keep from the TCP pose: a position coordinate (base frame) or the orientation.
+APPROACH_KEEP = ("x", "y", "z", "orientation")
 
 
 class LabelError(ValueError):
@@ -120,6 +133,59 @@ class Recovery:
 
 
 @dataclasses.dataclass(frozen=True)
+class ApproachRule:
+    """The keypose predicted for stage ``stage`` keeps the ``keep`` parts of the TCP pose it starts from
+    (where the previous stage arrived, as the robot measures it); the rest comes from the policy.
+
+    Example: ``stage = "release"``, ``keep = ["x", "y", "orientation"]``: the release descends on the
+    vertical through the arrived pre-release pose, to the height and gripper state the policy predicts.
+
+    Attributes:
+        stage: the label whose keypose is constrained.
+        keep: a non-empty subset of :data:`APPROACH_KEEP`, without repeats.
+        why: what the rule means, for the log.
+    """
+
+    stage: str
+    keep: tuple[str, ...]
+    why: str = ""
+
+    def __post_init__(self) -> None:
+        keep = tuple(self.keep)
+        object.__setattr__(self, "keep", keep)
+        if not keep:
+            raise ValueError(f"keep: expected at least one of {list(APPROACH_KEEP)}")
+        bad = [k for k in keep if k not in APPROACH_KEEP]
+        if bad:
+            raise ValueError(f"keep: unknown part(s) {bad}; known: {list(APPROACH_KEEP)}")
+        if len(set(keep)) != len(keep):
+            raise ValueError(f"keep: repeated part in {list(keep)}")
+
+    def apply(self, predicted: ArrayLike, tcp: ArrayLike) -> NDArray[np.float64]:
+        """``predicted`` ``(7,)`` ``[x, y, z, qx, qy, qz, qw]`` with the kept parts of ``tcp`` ``(7,)``.
+
+        Raises:
+            ValueError: either pose is not ``(7,)``.
+        """
+        out = np.array(predicted, dtype=np.float64)
+        src = np.asarray(tcp, dtype=np.float64)
+        if out.shape != (7,) or src.shape != (7,):
+            raise ValueError(f"approach: expected (7,) poses, got {out.shape} and {src.shape}")
+        for part in self.keep:
+            if part == "orientation":
+                out[3:7] = src[3:7]
+            else:
+                i = "xyz".index(part)
+                out[i] = src[i]
+        return out
+
+    def describe(self) -> str:
+        """``"release keeps x, y, orientation of the TCP (insert along the axis)"``."""
+        why = f" ({self.why})" if self.why else ""
+        return f"{self.stage} keeps {', '.join(self.keep)} of the TCP{why}"
+
+
+@dataclasses.dataclass(frozen=True)
 class LabelSchedule:
     """The label schedule of one task.
 
@@ -133,6 +199,7 @@ class LabelSchedule:
         instruction: default language instruction when a data source has none.
         notes: how the schedule was derived.
         recovery: the test-time recovery rules (none by default).
+        approach: the approach rules (none by default; at most one per stage).
     """
 
     task: str
@@ -144,6 +211,11 @@ class LabelSchedule:
     instruction: str = ""
     notes: str = ""
     recovery: Recovery = Recovery()
+    approach: tuple[ApproachRule, ...] = ()
+
+    def approach_for(self, label: str) -> ApproachRule | None:
+        """The approach rule of stage ``label`` (None when it has none)."""
+        return next((r for r in self.approach if r.stage == label), None)
 
     def stage_of(self, label: str, near: int) -> int:
         """The stage index of ``label`` in the pass that holds stage ``near`` (``"once"``: its index).
@@ -211,6 +283,7 @@ class _TaskEntry:
     instruction: str = ""
     notes: str = ""
     recovery: Recovery = Recovery()
+    approach: tuple[ApproachRule, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -292,6 +365,18 @@ def _parse(raw: Mapping[str, Any], where: str) -> MetaLabels:
                         f"{where}: tasks.{task}.recovery.rules[{i}].{field}: {label!r} is not one of the "
                         f"task's stages {list(e.stages)}"
                     )
+        seen: set[str] = set()
+        for i, approach in enumerate(e.approach):
+            if approach.stage not in e.stages:
+                raise LabelError(
+                    f"{where}: tasks.{task}.approach[{i}].stage: {approach.stage!r} is not one of the task's "
+                    f"stages {list(e.stages)}"
+                )
+            if approach.stage in seen:
+                raise LabelError(
+                    f"{where}: tasks.{task}.approach[{i}].stage: a second rule for {approach.stage!r}"
+                )
+            seen.add(approach.stage)
         fields = {f.name: getattr(e, f.name) for f in dataclasses.fields(e)}
         tasks[task] = LabelSchedule(task=task, **fields)
     return MetaLabels(dict(vocab), tasks)

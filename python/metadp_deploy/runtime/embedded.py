@@ -120,6 +120,8 @@ class TwinRunConfig:
             ``eval --out`` has not run yet).
         recovery: follow the task's recovery rules (``meta_labels.toml``: back to an earlier stage on what
             the robot measures after an arrival; see :class:`metadp_deploy.data.labels.Recovery`).
+        approach: follow the task's approach rules (``meta_labels.toml``: a stage's keypose keeps parts of
+            the TCP pose it starts from; see :class:`metadp_deploy.data.labels.ApproachRule`).
         frames: capture one RGB frame of the first twin camera at the start and after every keypose
             (:attr:`EpisodeResult.frames`, for rollout GIFs).
     """
@@ -144,6 +146,7 @@ class TwinRunConfig:
     inject: Callable[[Any, int], None] | None = None
     seeds: tuple[int, ...] = ()
     recovery: bool = False
+    approach: bool = False
     frames: bool = False
 
 
@@ -532,6 +535,7 @@ def run_twin_report(
                 ground_truth=ground_truth,
                 diagnose=task.diagnose,
                 recovery=load_meta_labels().schedule(task.name) if cfg.recovery else None,
+                approach=load_meta_labels().schedule(task.name) if cfg.approach else None,
             )
             if cfg.inject is not None:
                 cfg.inject(nodes, i)

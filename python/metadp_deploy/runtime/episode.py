@@ -106,7 +106,9 @@ class StepLog:
     for the same stage (NaN without a reference). ``truth``: the twin's ground truth after the step (twin
     only, for the failure analysis). ``signals``: what the robot measured after the keypose arrived
     (:data:`metadp_deploy.data.labels.SIGNALS`, read at the next step); ``recovery``: the recovery rule
-    that fired on them (``""``: none).
+    that fired on them (``""``: none). ``approach``: the approach rule that shaped the target (``""``:
+    none); then ``target`` is what was sent and ``predicted`` the policy's keypose (the expert errors are
+    the policy's: measured on ``predicted``).
     """
 
     step: int
@@ -128,6 +130,8 @@ class StepLog:
     truth: dict[str, float] | None = None
     signals: dict[str, float] = dataclasses.field(default_factory=dict)
     recovery: str = ""
+    approach: str = ""
+    predicted: list[float] | None = None
 
 
 @dataclasses.dataclass
@@ -244,6 +248,9 @@ class EpisodeRunner:
         recovery: the task's schedule whose :class:`~metadp_deploy.data.labels.Recovery` rules are followed
             after every arrival, on signals the robot measures (None: the schedule only advances). Its
             stages must be those ``label_at`` gives.
+        approach: the task's schedule whose :class:`~metadp_deploy.data.labels.ApproachRule` rules shape the
+            targets (a stage's keypose keeps parts of the TCP pose it starts from, as the robot measures it;
+            None: the policy's keypose is sent as it is).
     """
 
     def __init__(
@@ -259,8 +266,10 @@ class EpisodeRunner:
         ground_truth: Callable[[], dict[str, float] | None] | None = None,
         diagnose: Callable[[list[dict[str, float]], bool], Any] | None = None,
         recovery: LabelSchedule | None = None,
+        approach: LabelSchedule | None = None,
     ) -> None:
         self.recovery = recovery
+        self.approach = approach
         self.reference = reference
         self.ground_truth = ground_truth
         self.diagnose = diagnose
@@ -369,7 +378,12 @@ class EpisodeRunner:
                 logs.append(StepLog(step=step, meta_label=label, status="not_ready", reason=error))
                 break
             ref = self.reference(stage) if self.reference is not None else None
-            tid = ctl.send_target(reply.pose, reply.gripper_open)
+            rule = self.approach.approach_for(label) if self.approach is not None else None
+            pose = reply.pose
+            if rule is not None:  # from the TCP pose the robot measures where the previous stage arrived
+                pose = rule.apply(reply.pose, state.tcp_pose)
+                logger.debug("episode %d step %d: approach: %s", seed, step, rule.describe())
+            tid = ctl.send_target(pose, reply.gripper_open)
             log = StepLog(
                 step=step,
                 meta_label=label,
@@ -378,8 +392,10 @@ class EpisodeRunner:
                 pointmap_time=reply.pointmap_time,
                 policy_time=reply.policy_time,
                 predict_rtt=rtt,
-                target=reply.pose.tolist(),
+                target=pose.tolist(),
                 gripper_open=reply.gripper_open,
+                approach=rule.describe() if rule is not None else "",
+                predicted=reply.pose.tolist() if rule is not None else None,
             )
             if ref is not None:
                 log.expert_position_error, log.expert_orientation_error = pose_error(reply.pose, ref)

@@ -37,7 +37,19 @@ from metadp_deploy.runtime.episode import _jsonable as jsonable
 __all__ = ["EvalInfo", "cause_table", "episode_record", "jsonable", "write_gif", "write_report"]
 
 #: The settings that must match for ``eval --out`` to resume into an existing ``eval_info.json``.
-RESUME_KEYS = ("robot", "policy", "checkpoint", "backend", "denoise_steps", "realtime", "seed", "recovery")
+RESUME_KEYS = (
+    "robot",
+    "policy",
+    "checkpoint",
+    "backend",
+    "denoise_steps",
+    "realtime",
+    "seed",
+    "recovery",
+    "approach",
+)
+#: Settings added after eval_info files were first written: a file without the key ran with this value.
+RESUME_DEFAULTS: dict[str, Any] = {"approach": False}
 
 
 def episode_record(res: EpisodeResult, *, task: str, run: int) -> dict[str, Any]:
@@ -69,6 +81,8 @@ def _trace_row(s: Any) -> dict[str, Any]:
     keep = ("held", "axis_offset_mm", "bottom_mm", "tilt_deg", "in_hand_tilt_deg", "in_hand_offset_mm")
     truth = s.truth or {}
     row = {"label": s.meta_label, "status": s.status, "recovery": s.recovery}
+    if s.approach:
+        row["approach"] = s.approach
     row.update({k: round(v, 5) for k, v in s.signals.items() if math.isfinite(v)})
     row.update({k: round(truth[k], 2) for k in keep if k in truth and math.isfinite(truth[k])})
     return row
@@ -99,10 +113,12 @@ class EvalInfo:
                 raise ValueError(f"{path}: not an eval_info.json (no 'episodes' list)")
             old = raw.get("settings", {})
             for key in RESUME_KEYS:
-                if old.get(key) != self.settings.get(key):
+                default = RESUME_DEFAULTS.get(key)
+                was, now = old.get(key, default), self.settings.get(key, default)
+                if was != now:
                     raise ValueError(
-                        f"{path}: field 'settings.{key}': written with {old.get(key)!r}, this run has "
-                        f"{self.settings.get(key)!r}; use another --out folder to evaluate other settings"
+                        f"{path}: field 'settings.{key}': written with {was!r}, this run has {now!r}; use "
+                        "another --out folder to evaluate other settings"
                     )
             self.episodes = list(raw["episodes"])
 

@@ -106,6 +106,8 @@ class ControllerRunConfig:
         on_estop: after an episode ended by the e-stop: ``"wait"`` (the operator recovers the arm) or
             ``"end"`` the run.
         recovery: follow the task's phase-aware recovery rules (``meta_labels.toml``) after each arrival.
+        approach: follow the task's approach rules (``meta_labels.toml``): a stage's keypose keeps parts of
+            the TCP pose the robot measures where the previous stage arrived.
     """
 
     task: str
@@ -115,6 +117,7 @@ class ControllerRunConfig:
     episode: EpisodeConfig = dataclasses.field(default_factory=EpisodeConfig)
     on_estop: str = "wait"
     recovery: bool = False
+    approach: bool = False
 
     def __post_init__(self) -> None:
         if not self.task or not self.instruction:
@@ -188,6 +191,7 @@ def run_controller(
         cfg.instruction,
         config=cfg.episode,
         recovery=schedule if cfg.recovery else None,
+        approach=schedule if cfg.approach else None,
     )
     results: list[EpisodeResult] = []
     try:
