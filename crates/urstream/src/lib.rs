@@ -6,6 +6,9 @@
 //! reverse interface. Then it publishes the frame to the waiting readers and logs the cycle ([`log`]).
 //! [`stream::Stream`] is the handle that the binding layer wraps.
 //!
+//! [`ik`] is the arm's inverse kinematics for a whole sampled path (the safety check's IK of a motion
+//! before it is accepted); it is pure computation and shares nothing with the stream.
+//!
 //! Safety rules:
 //! - a setpoint that is not finite, outside the joint limits, or more than one step from the last one sent is
 //!   never sent: the stream holds and reports a fault;
@@ -15,6 +18,7 @@
 pub mod clock;
 pub mod error;
 pub mod frame;
+pub mod ik;
 pub mod log;
 pub mod message;
 pub mod stream;
