@@ -27,6 +27,7 @@ __all__ = [
     "set_buffer_reuse",
     "set_max_kernel",
     "set_num_threads",
+    "ur_ik_path",
     "ur_sample_trajectory",
     "voxel_downsample",
 ]
@@ -139,6 +140,25 @@ def ur_sample_trajectory(
     upper: NDArray[np.float64],
     max_step: NDArray[np.float64],
 ) -> NDArray[np.float64]: ...
+def ur_ik_path(
+    poses: NDArray[np.float64],
+    q_start: NDArray[np.float64],
+    *,
+    dh: NDArray[np.float64],
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    max_joint_step: float,
+    wrist_singularity: float,
+    elbow_singularity: float,
+    shoulder_singularity: float,
+    t_base_world: NDArray[np.float64],
+    t_tcp_flange: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], tuple[int, str, str] | None]:
+    """The UR IK along a path of TCP poses ``(n, 7)`` from ``q_start`` ``(6,)`` (crate ``urstream``,
+    module ``ik``; ``dh`` ``(4, 6)``: rows d, a, alpha, theta; ``t_base_world`` and ``t_tcp_flange`` the
+    inverses of the base and tool transforms): the solutions ``(k, 6)`` before the first failing sample and
+    ``(index, reason, message)`` of that failure, or None. Typed facade:
+    :meth:`metadp_deploy.motion.ik.URKinematics.solve_path`."""
 
 @final
 class UrServoStream:

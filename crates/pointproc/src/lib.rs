@@ -18,6 +18,8 @@ pub mod voxel;
 #[cfg(feature = "python")]
 mod py;
 #[cfg(feature = "python")]
+mod py_ik;
+#[cfg(feature = "python")]
 mod py_servo;
 
 pub use error::{Error, Result};

@@ -551,6 +551,7 @@ fn _pointproc(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(buffer_reuse, m)?)?;
     m.add_function(wrap_pyfunction!(set_max_kernel, m)?)?;
     crate::py_servo::register(m)?;
+    crate::py_ik::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
