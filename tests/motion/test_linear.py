@@ -160,3 +160,22 @@ def test_brake_stops_on_the_segment_within_limits(rng: np.random.Generator) -> N
     done = traj.brake(traj.duration + 1.0)
     assert done.duration == 0.0
     np.testing.assert_allclose(done.sample(0.0).position, goal[:3], atol=1e-9)
+
+
+@given(seed=st.integers(0, 2**32 - 1), scale=st.sampled_from([0.0, 1e-4, 0.05, 1.0]))
+def test_vectorised_sampling_equals_the_per_sample_poses(seed: int, scale: float) -> None:
+    """``sample_poses`` (one vectorised step, what the path IK uses) gives ``sample(t).pose`` to rounding,
+    for any motion: translation and rotation, either alone (``scale`` 0: a pure rotation), or none."""
+    rng = np.random.default_rng(seed)
+    start = _random_pose(rng)
+    goal = _random_pose(rng)
+    goal[:3] = start[:3] + scale * (goal[:3] - start[:3])
+    if seed % 5 == 0:
+        goal[3:] = start[3:]  # a pure translation (or, with scale 0, no motion at all)
+    traj = plan_linear(start, goal, LIMITS)
+    times = np.concatenate([[-0.1, 0.0], np.linspace(0.0, traj.duration, 37), [traj.duration + 0.5]])
+    expected = np.array([traj.sample(float(t)).pose for t in times])
+    np.testing.assert_allclose(traj.sample_poses(times), expected, rtol=0, atol=2e-15)
+    np.testing.assert_array_equal(traj.path_parameters(times), [traj.path(float(t))[0] for t in times])
+    s = np.array([0.0, 1e-13, 0.3, 1.0])
+    np.testing.assert_allclose(traj.poses_at(s), [traj.pose_at(float(x)) for x in s], rtol=0, atol=2e-15)

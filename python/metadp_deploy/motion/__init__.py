@@ -7,7 +7,8 @@
   and :class:`PandaKinematics` (damped least squares): ``forward(q)`` and ``solve(pose, q_near)`` with
   branch keeping and singularity refusal (:class:`IKError`). The UR solver
   (:func:`~metadp_deploy.motion.ik.ur_closest_ik`) is the project's only UR IK: the twin plant and the
-  controller emulator use it too.
+  controller emulator use it too. ``solve_path(poses, q_start)`` solves a whole sampled path; for the UR
+  in one native call (crate ``urstream``, a port of the same solver that agrees with it to rounding).
 - :class:`JointPath`: a motion's joints sampled in time (what the driver streams).
 """
 

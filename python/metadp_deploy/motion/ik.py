@@ -14,6 +14,14 @@ raises :class:`IKError` instead of returning a solution that
 Poses are ``(7,)`` ``[x, y, z, qx, qy, qz, qw]`` of the TCP in the robot base frame (the world frame of the
 twin). Each solver has a base transform ``T_world_base`` (where the kinematic base sits in that frame) and a
 tool transform ``T_flange_tcp`` (flange → TCP), both ``(4, 4)``.
+
+``solve_path(poses, q_start)`` solves a path ``(n, 7)`` sample by sample, each from the previous solution,
+and names the first failing sample (:attr:`IKError.index`). For the UR it runs in one call of the compiled
+extension by default (``metadp_deploy._pointproc.ur_ik_path``: the Rust crate ``urstream``, module ``ik``),
+a port of :func:`ur_closest_ik` and of :meth:`URKinematics.solve`'s checks, operation for operation: it
+agrees with the Python loop to rounding (``tests/motion/test_path_ik.py`` holds them within 1e-12 rad) and
+fails on the same sample with the same reason and message, about a hundred times faster. The Python code
+here stays the reference (``native=False``); the Panda always runs the Python loop.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -58,11 +67,13 @@ class IKError(RuntimeError):
     Attributes:
         reason: a short machine-readable reason: ``"unreachable"``, ``"joint_limits"``, ``"branch_switch"``,
             ``"joint_jump"`` or ``"singular"``.
+        index: the failing sample of a path (:meth:`ArmKinematics.solve_path`); None for a single pose.
     """
 
-    def __init__(self, reason: str, message: str) -> None:
+    def __init__(self, reason: str, message: str, *, index: int | None = None) -> None:
         super().__init__(message)
         self.reason = reason
+        self.index = index
 
 
 def _invert(t: F64) -> F64:
@@ -152,6 +163,29 @@ class ArmKinematics(abc.ABC):
             )
         return q
 
+    def solve_path(self, poses: ArrayLike, q_start: ArrayLike, *, native: bool = True) -> F64:
+        """Joints ``(n, dof)`` rad for the TCP poses ``(n, 7)`` of a path, each solved from the previous
+        sample's solution (``q_start`` for the first), with the checks of :meth:`solve`.
+
+        This is the reference loop (one :meth:`solve` per sample). ``native`` selects the compiled batch
+        where a subclass has one (:meth:`URKinematics.solve_path`); here it changes nothing.
+
+        Raises:
+            ValueError: malformed ``poses`` (not ``(n, 7)``, NaN or inf) or ``q_start``.
+            IKError: a sample has no acceptable solution; ``.index`` is that sample, the message starts with
+                ``"sample <index>: "``.
+        """
+        arr = _path_poses(poses)
+        q = self._joints(q_start, "q_start")
+        out = np.empty((arr.shape[0], self.dof))
+        for i in range(arr.shape[0]):
+            try:
+                q = self.solve(arr[i], q)
+            except IKError as exc:
+                raise IKError(exc.reason, f"sample {i}: {exc}", index=i) from exc
+            out[i] = q
+        return out
+
     def with_tcp_from_state(self, q: ArrayLike, tcp_pose: ArrayLike) -> ArmKinematics:
         """A copy whose tool transform makes ``forward(q)`` equal the reported ``tcp_pose`` (base kept).
 
@@ -185,6 +219,18 @@ class ArmKinematics(abc.ABC):
                 f"IK solution puts joint {j} at {q[j]:.4f} rad, "
                 f"outside [{self.lower[j]:.4f}, {self.upper[j]:.4f}]",
             )
+
+
+def _path_poses(poses: ArrayLike) -> F64:
+    """``poses`` as a C-contiguous ``(n, 7)`` float64 array (``ValueError`` for another shape or NaN)."""
+    arr = np.ascontiguousarray(poses, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 7:
+        raise ValueError(f"poses: expected shape (n, 7) [x, y, z, qx, qy, qz, qw] rows, got {arr.shape}")
+    bad = np.nonzero(~np.all(np.isfinite(arr), axis=1))[0]
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(f"poses: sample {i} contains NaN or inf: {arr[i].tolist()}")
+    return arr
 
 
 def _orthonormal(r: F64) -> F64:
@@ -602,6 +648,46 @@ class URKinematics(ArmKinematics):
                 )
         return best
 
+    def solve_path(self, poses: ArrayLike, q_start: ArrayLike, *, native: bool = True) -> F64:
+        """Joints ``(n, 6)`` rad for the TCP poses ``(n, 7)`` of a path, each from the previous solution.
+
+        ``native=True`` (default) solves the whole path in one call of the compiled extension
+        (``metadp_deploy._pointproc.ur_ik_path``, crate ``urstream``, module ``ik``): the same closed form,
+        refinement and checks as :meth:`solve`, operation for operation, so it agrees with the Python loop
+        (``native=False``, :meth:`ArmKinematics.solve_path`) to rounding and fails on the same sample with
+        the same reason and message.
+
+        Raises:
+            ValueError: malformed ``poses`` or ``q_start``.
+            IKError: a sample has no acceptable solution (``.index``, ``.reason``; the message starts with
+                ``"sample <index>: "``).
+            RuntimeError: ``native=True`` and the compiled extension lacks the function (an old build:
+                rebuild it, or pass ``native=False``).
+        """
+        if not native:
+            return super().solve_path(poses, q_start)
+        ur_ik_path = _native_ur_ik_path()
+        arr = _path_poses(poses)
+        q0 = self._joints(q_start, "q_start")
+        dh = np.array([self.dh.d, self.dh.a, self.dh.alpha, self.dh.theta], dtype=np.float64)
+        qs, failure = ur_ik_path(
+            arr,
+            q0,
+            dh=dh,
+            lower=np.ascontiguousarray(self.lower, dtype=np.float64),
+            upper=np.ascontiguousarray(self.upper, dtype=np.float64),
+            max_joint_step=self.max_joint_step,
+            wrist_singularity=self.wrist_singularity,
+            elbow_singularity=self.elbow_singularity,
+            shoulder_singularity=self.shoulder_singularity,
+            t_base_world=np.ascontiguousarray(self._T_base_world, dtype=np.float64),
+            t_tcp_flange=np.ascontiguousarray(self._T_tcp_flange, dtype=np.float64),
+        )
+        if failure is not None:
+            index, reason, message = failure
+            raise IKError(reason, f"sample {index}: {message}", index=index)
+        return np.asarray(qs, dtype=np.float64)
+
     def _check_singular(self, q: F64) -> None:
         if abs(math.sin(q[4])) < self.wrist_singularity:
             raise IKError("singular", f"wrist singularity: |sin(q5)| = {abs(math.sin(q[4])):.4f}")
@@ -613,6 +699,24 @@ class URKinematics(ArmKinematics):
             raise IKError(
                 "singular", f"shoulder singularity: wrist centre {r * 1000:.1f} mm from the base axis"
             )
+
+
+def _native_ur_ik_path() -> Callable[..., tuple[F64, tuple[int, str, str] | None]]:
+    """The compiled path IK (``_pointproc.ur_ik_path``); RuntimeError when the extension lacks it."""
+    hint = "rebuild the extension (pip install -e .) or pass native=False for the Python IK loop"
+    try:
+        from metadp_deploy import _pointproc
+    except ImportError as exc:
+        raise RuntimeError(
+            f"the native UR path IK needs metadp_deploy._pointproc, which fails to import: {exc}; {hint}"
+        ) from exc
+    fn = getattr(_pointproc, "ur_ik_path", None)
+    if fn is None:
+        raise RuntimeError(
+            "metadp_deploy._pointproc has no ur_ik_path (the compiled extension is older than this code); "
+            + hint
+        )
+    return fn  # type: ignore[no-any-return]
 
 
 # ---- Panda ------------------------------------------------------------------------------------------------

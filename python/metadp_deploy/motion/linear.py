@@ -170,6 +170,43 @@ class LinearTrajectory:
         quat = quat_normalize(quat_multiply(self.start[3:], quat_from_rotvec(s * self._rotvec_body)))
         return np.concatenate([pos, quat])
 
+    def path_parameters(self, times: ArrayLike) -> F64:
+        """``(n,)`` path parameter ``s`` at each of ``times`` ``(n,)`` s (as :meth:`path`, clamped)."""
+        t = np.asarray(times, dtype=np.float64).reshape(-1)
+        if self._profile is None:
+            return np.full(t.shape, float(self._s_rest))
+        at_time = self._profile.at_time  # type: ignore[attr-defined]
+        tc = np.clip(t, 0.0, self._duration)
+        s = np.fromiter((at_time(x)[0][0] for x in tc.tolist()), dtype=np.float64, count=tc.size)
+        return np.clip(s, 0.0, 1.0)
+
+    def poses_at(self, s: ArrayLike) -> F64:
+        """``(n, 7)`` poses at the path parameters ``s`` ``(n,)`` in ``[0, 1]``: :meth:`pose_at` in one
+        vectorised step (equal to it to rounding)."""
+        ss = np.asarray(s, dtype=np.float64).reshape(-1)
+        out = np.empty((ss.size, 7))
+        out[:, :3] = self.start[:3] + ss[:, None] * self._dp
+        # quat_from_rotvec of s · rotvec, row by row
+        rv = ss[:, None] * self._rotvec_body
+        angle = np.sqrt(np.einsum("ij,ij->i", rv, rv))
+        small = angle < 1e-12
+        rel = np.empty((ss.size, 4))
+        half = angle / 2
+        sin_half = np.sin(half)
+        rel[:, :3] = rv / np.where(small, 1.0, angle)[:, None] * sin_half[:, None]
+        rel[:, 3] = np.cos(half)
+        if np.any(small):
+            k = np.sqrt(1 + angle[small] * angle[small] / 4)
+            rel[small, :3] = rv[small] / 2 / k[:, None]
+            rel[small, 3] = 1.0 / k
+        quat = _quat_multiply_rows(self.start[3:], rel)
+        out[:, 3:] = quat / np.sqrt(np.einsum("ij,ij->i", quat, quat))[:, None]
+        return out
+
+    def sample_poses(self, times: ArrayLike) -> F64:
+        """``(n, 7)`` poses at ``times`` ``(n,)`` s: ``sample(t).pose`` for each, the poses in one step."""
+        return self.poses_at(self.path_parameters(times))
+
     def sample(self, t: float) -> TrajectorySample:
         """The pose and its velocities at time ``t`` seconds (clamped to ``[0, duration]``)."""
         s, sd, sdd = self.path(t)
@@ -219,6 +256,21 @@ class LinearTrajectory:
             f"LinearTrajectory(distance={self.distance:.4f} m, angle={math.degrees(self.angle):.2f} deg, "
             f"duration={self._duration:.3f} s)"
         )
+
+
+def _quat_multiply_rows(a: F64, b: F64) -> F64:
+    """``a ⊗ b[i]`` for one quaternion ``a`` ``(4,)`` and rows ``b`` ``(n, 4)`` (as ``quat_multiply``)."""
+    ax, ay, az, aw = (float(v) for v in a)
+    bx, by, bz, bw = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=1,
+    )
 
 
 def plan_linear(start: ArrayLike, goal: ArrayLike, limits: CartesianLimits | None = None) -> LinearTrajectory:

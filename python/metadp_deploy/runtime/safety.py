@@ -92,26 +92,32 @@ class SafetyConfig:
                 raise ValueError(f"{name}: expected a positive number, got {v}")
 
 
-def joint_path(traj: LinearTrajectory, kin: ArmKinematics, q_start: F64, period: float) -> JointPath:
+def joint_path(
+    traj: LinearTrajectory, kin: ArmKinematics, q_start: F64, period: float, *, native: bool = True
+) -> JointPath:
     """IK of ``traj`` sampled every ``period`` s (as the servo loop will), keeping the branch of ``q_start``.
 
     The only IK of a motion: the driver streams these samples (:meth:`JointPath.at`) and solves nothing in
-    its loop.
+    its loop. Every sample is solved and checked before the motion may start.
+
+    ``native=True`` (default): the poses are sampled in one vectorised step
+    (:meth:`LinearTrajectory.sample_poses`) and solved by :meth:`ArmKinematics.solve_path`, for a UR arm in
+    one call of the compiled extension (it raises RuntimeError when the extension lacks it). ``native=False``:
+    the Python reference, ``kin.solve(traj.sample(t).pose, q)`` sample by sample (the tests and the
+    benchmarks compare the two).
 
     Returns:
         the path: ``times (n,)`` = ``period, 2 period, ...``, the last one ``traj.duration``; ``qs (n, dof)``,
         the last row the goal; ``q_start``.
 
     Raises:
-        IKError: a sample has no acceptable solution.
+        IKError: a sample has no acceptable solution (``.index`` says which).
     """
     times = sample_times(traj.duration, period)
-    qs = np.empty((times.size, kin.dof))
-    q = q_start
-    for i, t in enumerate(times):
-        q = kin.solve(traj.sample(float(t)).pose, q)
-        qs[i] = q
-    return JointPath(times, qs, np.array(q_start, dtype=np.float64))
+    q0 = np.array(q_start, dtype=np.float64)
+    poses = traj.sample_poses(times) if native else np.array([traj.sample(float(t)).pose for t in times])
+    qs = kin.solve_path(poses, q0, native=native)
+    return JointPath(times, qs, q0)
 
 
 def check_target(
