@@ -103,21 +103,29 @@ def test_the_loop_streams_the_checked_path_and_solves_no_ik(
     driver: tuple[DriverCore, list[MotionStatus]],
 ) -> None:
     """The setpoints are the joint path the safety check solved at submit (exactly, sample for sample);
-    the servo loop thread never calls the IK."""
+    the servo loop thread never calls the IK. The UR path is solved in one native call
+    (``kin.solve_path``), which calls no per-sample ``kin.solve``."""
     core, statuses = driver
     solver_threads: list[str] = []
+    solved_samples: list[int] = []
     sent: list[np.ndarray] = []
-    solve, servo = core.kin.solve, core.robot.servo_joints
+    solve, solve_path, servo = core.kin.solve, core.kin.solve_path, core.robot.servo_joints
 
     def counting_solve(pose: np.ndarray, q_near: np.ndarray) -> np.ndarray:
         solver_threads.append(threading.current_thread().name)
         return solve(pose, q_near)
+
+    def counting_solve_path(poses: np.ndarray, q_start: np.ndarray, *, native: bool = True) -> np.ndarray:
+        solver_threads.append(threading.current_thread().name)
+        solved_samples.append(len(poses))
+        return solve_path(poses, q_start, native=native)
 
     def recording_servo(q: np.ndarray) -> None:
         sent.append(np.array(q))
         servo(q)
 
     core.kin.solve = counting_solve  # type: ignore[method-assign]
+    core.kin.solve_path = counting_solve_path  # type: ignore[method-assign]
     core.robot.servo_joints = recording_servo  # type: ignore[method-assign]
     try:
         assert core.submit(_target(core, (0.03, 0.02, -0.03))).state == "accepted"
@@ -128,8 +136,9 @@ def test_the_loop_streams_the_checked_path_and_solves_no_ik(
         assert core.wait_idle(10.0)
     finally:
         core.kin.solve = solve  # type: ignore[method-assign]
+        core.kin.solve_path = solve_path  # type: ignore[method-assign]
         core.robot.servo_joints = servo  # type: ignore[method-assign]
-    assert path is not None and n_submit == len(path.times) > 10
+    assert path is not None and n_submit == 1 and solved_samples == [len(path.times)] and len(path.times) > 10
     assert len(solver_threads) == n_submit, "the servo loop solved IK"
     assert "servo-loop" not in solver_threads
     # every path sample was sent, in order, and nothing else moved the arm
