@@ -179,3 +179,32 @@ def test_vectorised_sampling_equals_the_per_sample_poses(seed: int, scale: float
     np.testing.assert_array_equal(traj.path_parameters(times), [traj.path(float(t))[0] for t in times])
     s = np.array([0.0, 1e-13, 0.3, 1.0])
     np.testing.assert_allclose(traj.poses_at(s), [traj.pose_at(float(x)) for x in s], rtol=0, atol=2e-15)
+
+
+def test_a_20_mm_line_at_the_default_limits_plans() -> None:
+    """ruckig 0.19 raises RuckigError (not a RuntimeError) for the exact ratios of this line; the planner
+    retries with the limits shrunk by 1e-9 instead of letting it escape ``submit`` (it did before)."""
+    import ruckig
+
+    start = np.array([-0.3, 0.0, 0.2, 1.0, 0.0, 0.0, 0.0])
+    goal = start.copy()
+    goal[0] += 0.02
+    otg, inp = ruckig.Ruckig(1), ruckig.InputParameter(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [1.0], [0.0], [0.0]
+    lim = CartesianLimits()
+    d = float(np.linalg.norm(goal[:3] - start[:3]))  # as the planner computes it (0.02 plus rounding)
+    inp.max_velocity = [lim.linear_velocity / d]
+    inp.max_acceleration = [lim.linear_acceleration / d]
+    inp.max_jerk = [lim.linear_jerk / d]
+    try:  # the corner case itself (a newer ruckig may plan it: then only the retry is untested here)
+        otg.calculate(inp, ruckig.Trajectory(1))
+        raw_fails = False
+    except ruckig.RuckigError:
+        raw_fails = True
+    traj = plan_linear(start, goal, lim)
+    np.testing.assert_allclose(traj.sample(traj.duration).pose, goal, atol=1e-9)
+    assert 0.3 < traj.duration < 0.5
+    brake = traj.brake(0.5 * traj.duration)
+    assert brake.duration > 0
+    assert raw_fails or ruckig.__version__ != "0.19.4"

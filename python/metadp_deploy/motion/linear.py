@@ -17,7 +17,9 @@ raises :class:`PlanningError`.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -35,6 +37,8 @@ from metadp_deploy.motion.rotations import (
 F64 = NDArray[np.float64]
 
 __all__ = ["CartesianLimits", "LinearTrajectory", "PlanningError", "TrajectorySample", "plan_linear"]
+
+logger = logging.getLogger(__name__)
 
 # Motions shorter than this (metres and radians) are treated as "already there".
 _EPS_DISTANCE = 1e-9
@@ -245,9 +249,8 @@ class LinearTrajectory:
         inp.max_velocity = [vmax]
         inp.max_acceleration = [amax]
         inp.max_jerk = [jmax]
-        traj = ruckig.Trajectory(1)
-        result = otg.calculate(inp, traj)
-        if result not in (ruckig.Result.Working, ruckig.Result.Finished):
+        traj = _calculate(otg, inp)
+        if traj is None:
             return LinearTrajectory(self.start, self.goal, self.limits, None, self._s_limits, s)
         return LinearTrajectory(self.start, self.goal, self.limits, traj, self._s_limits)
 
@@ -256,6 +259,33 @@ class LinearTrajectory:
             f"LinearTrajectory(distance={self.distance:.4f} m, angle={math.degrees(self.angle):.2f} deg, "
             f"duration={self._duration:.3f} s)"
         )
+
+
+#: ruckig 0.19 fails on a few exact limit ratios (e.g. v/a/j = 12.5/50/500 /s^n, a 20 mm line at the default
+#: limits: "error in step 1"); those limits shrunk by this relative amount plan normally.
+_RUCKIG_RETRY_SCALE = 1.0 - 1e-9
+
+
+def _calculate(otg: Any, inp: Any) -> Any | None:
+    """ruckig's trajectory for ``inp``, or None; on a failure once more with the limits shrunk by
+    :data:`_RUCKIG_RETRY_SCALE` (tighter limits are never violated by the result)."""
+    import ruckig
+
+    for attempt in range(2):
+        if attempt:
+            inp.max_velocity = [v * _RUCKIG_RETRY_SCALE for v in inp.max_velocity]
+            inp.max_acceleration = [v * _RUCKIG_RETRY_SCALE for v in inp.max_acceleration]
+            inp.max_jerk = [v * _RUCKIG_RETRY_SCALE for v in inp.max_jerk]
+        traj = ruckig.Trajectory(1)
+        try:
+            result = otg.calculate(inp, traj)
+        except (RuntimeError, ruckig.RuckigError) as exc:  # ruckig raises RuckigError, not a RuntimeError
+            logger.debug("ruckig failed (attempt %d): %s", attempt + 1, str(exc).splitlines()[:2])
+            continue
+        if result in (ruckig.Result.Working, ruckig.Result.Finished):
+            return traj
+        logger.debug("ruckig result %s (attempt %d)", result, attempt + 1)
+    return None
 
 
 def _quat_multiply_rows(a: F64, b: F64) -> F64:
@@ -321,13 +351,12 @@ def plan_linear(start: ArrayLike, goal: ArrayLike, limits: CartesianLimits | Non
     inp.max_velocity = [s_limits[0]]
     inp.max_acceleration = [s_limits[1]]
     inp.max_jerk = [s_limits[2]]
-    traj = ruckig.Trajectory(1)
-    try:
-        result = otg.calculate(inp, traj)
-    except RuntimeError as exc:  # ruckig raises for invalid input
-        raise PlanningError(f"ruckig rejected the motion: {exc}") from exc
-    if result not in (ruckig.Result.Working, ruckig.Result.Finished):
-        raise PlanningError(f"ruckig could not plan the motion: {result}")
+    traj = _calculate(otg, inp)
+    if traj is None:
+        raise PlanningError(
+            f"ruckig could not plan the motion ({d * 1e3:.1f} mm, {math.degrees(th):.2f} deg, path limits "
+            f"v {s_limits[0]:.6g} a {s_limits[1]:.6g} j {s_limits[2]:.6g} /s^n)"
+        )
     _check_profile(traj)
     return LinearTrajectory(p0, p1, lim, traj, s_limits)
 
