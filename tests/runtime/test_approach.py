@@ -9,55 +9,35 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from metadp_deploy.data.labels import ApproachRule, load_meta_labels
-from metadp_deploy.motion.rotations import matrix_to_pose
+from metadp_deploy.data.labels import ApproachRule
 from metadp_deploy.runtime.embedded import TwinRunConfig, run_twin
 from metadp_deploy.runtime.episode import EpisodeConfig
-from metadp_deploy.runtime.messages import CameraFrame, PredictRequest
 
 pytestmark = pytest.mark.sim
 
 OFFSET = -0.016  # m along x, the release bias of the failure analysis
 
 
-class BiasedRelease:
-    """The scripted expert's keypose for the requested meta label, from the live scene; ``release`` moved
-    ``OFFSET`` along x (its orientation turned by 0.1 rad about z as well)."""
-
-    camera_names = ("front",)
-
-    def __init__(self) -> None:
-        self.nodes: Any = None
-        self.stages = load_meta_labels().schedule("peg-insertion").stages
-
-    def attach(self, nodes: Any, _episode: int) -> None:  # TwinRunConfig.inject: hands over the twin
-        self.nodes = nodes
-
-    def __call__(
-        self, frames: dict[str, CameraFrame], request: PredictRequest
-    ) -> tuple[NDArray[np.float64], bool, float, float]:
-        stage = self.stages.index(request.meta_label)
-        with self.nodes.lock:
-            kp = next(k for i, k in enumerate(self.nodes.env.task.expert()) if i == stage)
-        pose = np.asarray(matrix_to_pose(kp.T_base_tcp), np.float64)
-        if request.meta_label == "release":
-            pose[0] += OFFSET
-            half = 0.05  # 0.1 rad about z, applied to the quaternion [x, y, z, w]
-            qz = np.array([0.0, 0.0, np.sin(half), np.cos(half)])
-            x1, y1, z1, w1 = qz
-            x2, y2, z2, w2 = pose[3:]
-            pose[3:] = [
-                w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-                w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            ]
-        return pose, bool(kp.gripper_open), 0.0, 0.0
+def biased_release(label: str, pose: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``release`` moved ``OFFSET`` along x and turned by 0.1 rad about z (quaternion ``[x, y, z, w]``)."""
+    if label != "release":
+        return pose
+    pose[0] += OFFSET
+    half = 0.05
+    x1, y1, z1, w1 = 0.0, 0.0, np.sin(half), np.cos(half)
+    x2, y2, z2, w2 = pose[3:]
+    pose[3:] = [
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+    ]
+    return pose
 
 
 @pytest.mark.parametrize("approach", [False, True])
-def test_a_biased_release_goes_down_the_pre_release_axis(approach: bool) -> None:
-    expert = BiasedRelease()
+def test_a_biased_release_goes_down_the_pre_release_axis(approach: bool, stage_expert: Any) -> None:
+    expert = stage_expert(biased_release)
     cfg = TwinRunConfig(
         robot="sim-ur3",
         backend="direct",
