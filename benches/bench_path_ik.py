@@ -10,6 +10,11 @@ refinement on the exact model). Before timing, each motion's two paths are compa
 difference). ``native IK`` is the native solve alone on poses sampled beforehand; ``sampling`` the
 vectorised pose sampling alone (ruckig's profile read once per sample).
 
+The outside reference, on the nominal table (it has no calibrated model): ``ur_analytic_ik`` (C++ through
+nanobind, the UR IK package a Python user would pick), ``ur3.inverse_kinematics_closest`` called once per
+sample from the previous solution, on flange matrices computed beforehand (so its time is the IK calls alone,
+and it makes none of the limit, branch, singularity or jump checks); compared with ``native IK``.
+
 Usage::
 
     python benches/bench_path_ik.py [--rounds 7] [--json benches/path_ik.json]
@@ -33,7 +38,7 @@ import numpy as np
 from metadp_deploy.motion import CartesianLimits, URKinematics, plan_linear
 from metadp_deploy.motion.ik import UR3_DH
 from metadp_deploy.motion.joint_path import sample_times
-from metadp_deploy.motion.rotations import quat_from_rotvec, quat_multiply
+from metadp_deploy.motion.rotations import pose_to_matrix, quat_from_rotvec, quat_multiply
 from metadp_deploy.runtime.safety import joint_path
 
 Q0 = np.array([0.0, -1.7, 1.8, -1.671, -1.5708, 0.0])
@@ -66,6 +71,19 @@ def load() -> str:
     return ", ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
+def _outside_loop(flanges: list[np.ndarray], q0: np.ndarray) -> np.ndarray:
+    """ur_analytic_ik's closest solution per flange matrix, each from the previous solution."""
+    import ur_analytic_ik
+
+    ik = ur_analytic_ik.ur3.inverse_kinematics_closest
+    q = q0
+    out = np.empty((len(flanges), 6))
+    for i, m in enumerate(flanges):
+        q = ik(m, *q)[0]
+        out[i] = q
+    return out
+
+
 def _timed(fn: Callable[[], object]) -> float:
     t0 = time.perf_counter()
     fn()
@@ -88,6 +106,13 @@ def run(rounds: int) -> dict[str, Any]:
                 nat = joint_path(traj, kin, Q0, period, native=True)
                 times = sample_times(traj.duration, period)
                 poses = traj.sample_poses(times)
+                to_base, to_flange = kin._T_base_world, kin._T_tcp_flange
+                flanges = [np.ascontiguousarray(to_base @ pose_to_matrix(p) @ to_flange) for p in poses]
+                outside = table == "nominal" and _has_outside()
+                dq_outside = float("nan")
+                if outside:
+                    d = _outside_loop(flanges, Q0) - nat.qs
+                    dq_outside = float(np.max(np.abs((d + np.pi) % (2 * np.pi) - np.pi)))
                 cases.append(
                     {
                         "table": table,
@@ -95,18 +120,26 @@ def run(rounds: int) -> dict[str, Any]:
                         "hz": hz,
                         "samples": int(times.size),
                         "max_dq": float(np.max(np.abs(ref.qs - nat.qs))),
+                        "max_dq_outside": dq_outside,
                         "run": {
                             "python": lambda t=traj, k=kin, p=period: joint_path(t, k, Q0, p, native=False),
                             "native": lambda t=traj, k=kin, p=period: joint_path(t, k, Q0, p, native=True),
                             "native_ik": lambda k=kin, x=poses: k.solve_path(x, Q0),
                             "sampling": lambda t=traj, x=times: t.sample_poses(x),
+                            **({"outside": lambda f=flanges: _outside_loop(f, Q0)} if outside else {}),
                         },
-                        "times": {"python": [], "native": [], "native_ik": [], "sampling": []},
+                        "times": {
+                            "python": [],
+                            "native": [],
+                            "native_ik": [],
+                            "sampling": [],
+                            **({"outside": []} if outside else {}),
+                        },
                     }
                 )
     for _ in range(rounds):
         for case in cases:
-            for name in ("python", "native", "native_ik", "sampling"):
+            for name in case["times"]:
                 reps = 1 if name == "python" else 5
                 case["times"][name].extend(_timed(case["run"][name]) for _ in range(reps))
     out = []
@@ -120,6 +153,14 @@ def run(rounds: int) -> dict[str, Any]:
         row["ratio_min"] = row["python_min_ms"] / row["native_min_ms"]
         out.append(row)
     return {"rows": out}
+
+
+def _has_outside() -> bool:
+    try:
+        import ur_analytic_ik  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def main() -> None:
@@ -146,6 +187,20 @@ def main() -> None:
             f"| {r['ratio_median']:.0f}× / {r['ratio_min']:.0f}× "
             f"| {r['native_ik_median_ms']:.2f} | {r['sampling_median_ms']:.2f} | {r['max_dq']:.1e} |"
         )
+    rows = [r for r in result["rows"] if "outside_median_ms" in r]
+    if rows:
+        print("\nAgainst ur_analytic_ik (nominal table, IK calls alone; medians):\n")
+        print(
+            "| line | rate | samples | ur_analytic_ik loop ms | native IK ms | ratio "
+            "| max \\|Δq\\| rad (mod 2π) |"
+        )
+        print("|---|---|---|---|---|---|---|")
+        for r in rows:
+            ratio = r["outside_median_ms"] / r["native_ik_median_ms"]
+            print(
+                f"| {r['mm']} mm + 0.2 rad | {r['hz']} Hz | {r['samples']} | {r['outside_median_ms']:.2f} "
+                f"| {r['native_ik_median_ms']:.2f} | {ratio:.2f}× | {r['max_dq_outside']:.1e} |"
+            )
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=1) + "\n")
 
