@@ -286,7 +286,7 @@ def test_a_native_storm_holds_the_motion(emu: UREmulator) -> None:
         # From now on the realtime server sends every second frame together with the one before it (two
         # frames in one send, on the real socket): the stream sees a batch, a late cycle, every 2 periods.
         listeners = emu.controller.frame_listeners
-        at = next(i for i, fn in enumerate(listeners) if getattr(fn, "__name__", "") == "broadcast")
+        at = listeners.index(emu.send_realtime_frame)
         send = listeners[at]
         held: list[bytes] = []
 

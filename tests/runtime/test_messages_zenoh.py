@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 
 from metadp_deploy.runtime.messages import SCHEMA_VERSION, Keys, MotionStatus, Sequencer
 from metadp_deploy.runtime.nodes import ControllerNode
@@ -97,11 +98,16 @@ def test_malformed_payloads_over_zenoh_are_counted_not_tracebacks(
     dropped_before = node.statuses.total_dropped
     caplog.clear()
     with caplog.at_level(logging.DEBUG):
+        # BLOCK: a put under the default congestion control (DROP) may be dropped in transit on a loaded
+        # host (the 100 kB payloads), and then it is never received, so never counted (CI saw 6 of 9)
+        block = zenoh.CongestionControl.BLOCK
         for payload, _ in MALFORMED:
-            intruder.put(keys.status, payload)
-            intruder.put(keys.robot_state, payload)
+            intruder.put(keys.status, payload, congestion_control=block)
+            intruder.put(keys.robot_state, payload, congestion_control=block)
         # a valid status behind them (same publisher, same key: delivered in order) marks the end
-        intruder.put(keys.status, driver.encode(MotionStatus(target_id=2, state="arrived")))
+        intruder.put(
+            keys.status, driver.encode(MotionStatus(target_id=2, state="arrived")), congestion_control=block
+        )
         assert wait_for(lambda: node.statuses.accepted > accepted_before)
         assert wait_for(lambda: node.states.total_dropped >= len(MALFORMED))
     assert node.statuses.total_dropped - dropped_before == len(MALFORMED)

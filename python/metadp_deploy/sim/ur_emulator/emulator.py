@@ -198,8 +198,7 @@ class UREmulator:
                 self._servers.clear()
                 raise
             ctl = self.controller
-            realtime = self._servers["realtime"]
-            ctl.frame_listeners.append(lambda frame: realtime.broadcast(frames.stamp_send_time(frame)))
+            ctl.frame_listeners.append(self.send_realtime_frame)
             rtde = self._servers["rtde"]
             if isinstance(rtde, RtdeServer):
                 ctl.frame_listeners.append(lambda _frame: rtde.publish(ctl.last_sample()))
@@ -279,6 +278,11 @@ class UREmulator:
     def period(self) -> float:
         """Control period, seconds."""
         return self.controller.period
+
+    def send_realtime_frame(self, frame: bytes) -> None:
+        """Push one realtime frame to every realtime client, its ``test_value`` stamped with the send time
+        (:func:`frames.stamp_send_time`); the controller calls it once per cycle (a frame listener)."""
+        self._servers["realtime"].broadcast(frames.stamp_send_time(frame))
 
     def stats(self) -> ControllerStats:
         """The control clock's counters (cycles, missed servo cycles, protective stops, ...)."""
