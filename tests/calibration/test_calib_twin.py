@@ -58,8 +58,9 @@ def _calibrate(
         raise
 
 
-# eye-in-hand runs with the slow tests (the same solver and checks; keeps the default selection under 10 min)
-@pytest.mark.parametrize("mode", ["eye-to-hand", pytest.param("eye-in-hand", marks=pytest.mark.slow)])
+# both run with the slow tests (13 s each; keeps the default selection under 10 min)
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["eye-to-hand", "eye-in-hand"])
 def test_twin_calibration_accuracy_25_poses(mode: Mode, tmp_path: Path) -> None:
     scene, captured, solution, intr = _calibrate(mode, seed=0)
     try:
@@ -137,6 +138,7 @@ def test_missing_intrinsics_and_board_out_of_view() -> None:
         scene.close()
 
 
+@pytest.mark.slow  # 26 s: with the slow tests (keeps the default selection under 10 min)
 def test_cli_calibrate_check_and_refusals(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "twin.yaml"
     assert (

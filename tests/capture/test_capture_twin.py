@@ -104,6 +104,7 @@ def test_scripted_capture_gives_exact_forward_episode(twin: Twin, tmp_path: Path
     _check_episode(store.read("peg-insertion-0000"), planned, reverse)
 
 
+@pytest.mark.slow  # 20 s: with the slow tests (keeps the default selection under 10 min)
 def test_interrupted_capture_leaves_nothing_and_resumes(twin: Twin, tmp_path: Path) -> None:
     store = EpisodeStore(tmp_path / "demos", create=True)
     # episode 0 finishes; the operator quits at the third keypose of episode 1

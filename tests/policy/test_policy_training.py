@@ -152,6 +152,7 @@ def test_overfit_tiny_dataset_position_error_bound(tmp_path: Path, tiny_run: Run
     assert m.open_acc == 1.0, m
 
 
+@pytest.mark.slow  # 15 s: with the slow tests (keeps the default selection under 10 min)
 def test_train_and_viz_meta_commands_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
     toml = tmp_path / "run.toml"

@@ -60,6 +60,7 @@ def _check_same(policy: str) -> None:
     assert len(a) >= 1
 
 
+@pytest.mark.slow  # 16 s: with the slow tests (keeps the default selection under 10 min)
 def test_expert_episode_is_bit_identical_on_the_same_seed() -> None:
     _check_same("expert")
 
