@@ -5,6 +5,7 @@ use numpy::{IntoPyArray, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntyped
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
+use crate::py_servo::six;
 use urstream::ik::{DhTable, Mat4, PathSolution, Thresholds, UrIk};
 use urstream::Error;
 
@@ -18,14 +19,6 @@ fn to_py(e: Error) -> PyErr {
     match e {
         Error::Value(m) | Error::State(m) => PyValueError::new_err(m),
     }
-}
-
-fn six(name: &str, a: &PyReadonlyArray1<'_, f64>) -> PyResult<[f64; 6]> {
-    let s = a.as_slice().map_err(|_| {
-        PyValueError::new_err(format!("{name}: expected a C-contiguous float64 array"))
-    })?;
-    <[f64; 6]>::try_from(s)
-        .map_err(|_| PyValueError::new_err(format!("{name}: expected 6 values, got {}", s.len())))
 }
 
 fn rows<const N: usize>(name: &str, a: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<[f64; N]>> {

@@ -25,7 +25,8 @@ fn to_py(e: Error) -> PyErr {
     }
 }
 
-fn six(name: &str, a: &PyReadonlyArray1<'_, f64>) -> PyResult<[f64; 6]> {
+/// A `(6,)` float64 array as `[f64; 6]` (also used by the IK binding); names `name` in the error.
+pub(crate) fn six(name: &str, a: &PyReadonlyArray1<'_, f64>) -> PyResult<[f64; 6]> {
     let s = a.as_slice().map_err(|_| {
         PyValueError::new_err(format!("{name}: expected a C-contiguous float64 array"))
     })?;
