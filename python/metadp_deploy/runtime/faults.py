@@ -213,7 +213,10 @@ FAULTS: tuple[Fault, ...] = (
     Fault("camera_frozen", _camera_frozen, False, frozenset({"fault:no_frames"})),
     Fault("driver_error", _driver_error, True, frozenset({"fault:driver_error"})),
     Fault("estop", _estop, True, frozenset({"fault:estop"})),
-    Fault("process_stall", _process_stall, True, _ABSORBED | {"fault:watchdog"}),
+    # A real controller keeps its clock while the host is stopped: the program's 50 ms read timeout ends it
+    # (fault:program_ended). The twin's emulator runs in the stopped process, so after SIGCONT it is a race
+    # whether its program thread or the host's servo thread runs first: absorbed, or the program ended.
+    Fault("process_stall", _process_stall, True, _ABSORBED | {"fault:watchdog", "fault:program_ended"}),
     Fault("workspace", _workspace, False, _ABSORBED),
     Fault("joint_flip", _joint_flip, False, _ABSORBED),
     Fault(
