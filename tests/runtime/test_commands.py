@@ -59,6 +59,41 @@ def test_run_rejects_bad_arguments() -> None:
     assert cli.main(["-q", "run", "--robot", "panda", "--host", "127.0.0.1", "--inject-faults"]) == 2
 
 
+@pytest.mark.parametrize(
+    ("argv", "why"),
+    [
+        (["--robot", "sim-panda", "--realtime"], "sim-panda has none"),
+        (["--robot", "panda", "--host", "127.0.0.1"], "a panda has none"),
+        (["--backend", "direct", "--realtime"], "direct backend"),
+        ([], "needs --realtime"),
+    ],
+)
+def test_run_refuses_the_native_servo_stream_where_it_cannot_run(
+    argv: list[str], why: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    """``--servo-stream native`` is the UR client's: refused (exit 2, the reason named) for a Panda, the
+    direct backend and the lock-step emulator clock, before anything is loaded."""
+    assert cli.main(["run", "--servo-stream", "native", *argv]) == 2
+    assert why in caplog.text, caplog.text
+
+
+def test_servo_stream_reaches_the_ur3_and_the_twin_run(tmp_path: Path) -> None:
+    """The flag and the deployment file's robot.servo_stream reach the UR3 client's settings."""
+    from metadp_deploy.commands import run as run_cmd
+
+    real = ["run", "--robot", "ur3", "--host", "10.0.0.2", "--camera", "front=1", "--calibration", "c.yaml"]
+    real += ["--task", "peg-insertion", "--instruction", "insert the peg into the hole"]
+    args = cli.build_parser().parse_args([*real, "--servo-stream", "native"])
+    assert run_cmd.hardware_config(args).robot.ur3 == {"servo_stream": "native"}
+    cfg = tmp_path / "twin.toml"
+    cfg.write_text('[robot]\nkind = "sim-ur3"\nservo_stream = "native"\n')
+    args = cli.build_parser().parse_args(["run", "--config", str(cfg)])
+    run_cmd.apply_config(args)
+    assert args.servo_stream == "native" and run_cmd.servo_stream_problem(args) is not None
+    args.realtime = True
+    assert run_cmd.servo_stream_problem(args) is None
+
+
 def test_node_session_config_from_arguments(tmp_path: Path) -> None:
     parser = cli.build_parser()
     pw = tmp_path / "pw"

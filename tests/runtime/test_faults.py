@@ -188,6 +188,56 @@ def test_cli_inject_faults_prints_its_summary(capsys: pytest.CaptureFixture[str]
     assert summary["emulator"]["protective_stops_by_setpoints"] == 0
 
 
+#: The faults the native (Rust) servo stream meets on its own: the controller's and the process's.
+NATIVE_FAULTS = (
+    "protective_stop",
+    "reverse_closed",
+    "realtime_stall",
+    "driver_error",
+    "estop",
+    "process_stall",
+)
+
+
+@pytest.mark.slow
+def test_native_servo_stream_survives_the_controller_faults() -> None:
+    """``run --robot sim-ur3 --realtime --servo-stream native``: the UR client's Rust servo thread behind the
+    emulator, one fault of :data:`NATIVE_FAULTS` per episode, then a clean episode. Each faulted episode ends
+    in one of its fault's outcomes, the arm is recovered each time, no setpoint broke the joint speed limits
+    (the emulator's record) and the last episode reaches its keyposes again."""
+    injections: list[Injection] = []
+
+    def inject(nodes: Any, episode: int) -> None:
+        if episode < len(NATIVE_FAULTS):
+            injections.append(inject_now(nodes, BY_NAME[NATIVE_FAULTS[episode]], timeout=30.0))
+
+    report = run_twin_report(
+        TwinRunConfig(
+            robot="sim-ur3",
+            policy="expert",
+            episodes=len(NATIVE_FAULTS) + 1,
+            seed=3,
+            auto_unlock=True,
+            inject=inject,
+            realtime=True,
+            servo_stream="native",
+        )
+    )
+    for inj in injections:
+        assert inj.thread is not None
+        inj.thread.join(10.0)
+    em = report.emulator
+    assert em["protective_stops_by_setpoints"] == 0, em["protective_stop_reasons"]
+    assert em["max_implied_speed_ratio"] <= 1.0, em
+    assert not report.stopped, report.stopped
+    assert len(report.episodes) == len(NATIVE_FAULTS) + 1
+    for name, episode in zip(NATIVE_FAULTS, report.episodes, strict=False):
+        assert episode.outcome in BY_NAME[name].outcomes, (name, episode.outcome, episode.error)
+    last = report.episodes[-1]
+    assert any(s.status == "arrived" for s in last.logs), last.error
+    assert last.outcome in ("success", "fault:tracking"), (last.outcome, last.error)
+
+
 # ---- quick checks (default selection) ---------------------------------------------------------------------
 
 

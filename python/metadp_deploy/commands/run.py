@@ -74,6 +74,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     options.add_recovery(parser)
     options.add_approach(parser)
     parser.add_argument(
+        "--servo-stream",
+        choices=("python", "native"),
+        default="python",
+        help="ur3, and sim-ur3 behind the emulator with --realtime: the UR client's servo stream, python or "
+        "native (a Rust thread that never takes the GIL; default python)",
+    )
+    parser.add_argument(
         "--backend",
         choices=("emulator", "direct"),
         help="sim-ur3: emulator (UR emulator + UR client; default) or direct (the twin robot object)",
@@ -179,6 +186,7 @@ def _recorder(args: argparse.Namespace) -> Any:
 FILE_FLAGS = {
     ("robot", "kind"): "robot",
     ("robot", "host"): "host",
+    ("robot", "servo_stream"): "servo_stream",
     ("policy", "kind"): "policy",
     ("policy", "checkpoint"): "checkpoint",
     ("policy", "device"): "device",
@@ -262,7 +270,8 @@ def hardware_config(args: argparse.Namespace, file: Any = None) -> Any:
             raise UsageError(f"{flag}: twin only (sim-ur3, sim-panda); on a real {args.robot} {why}")
     extra: dict[str, Any] = {}
     if file is None:
-        robot = RobotConfig(args.robot, host=args.host)
+        ur3 = {"servo_stream": args.servo_stream} if args.robot == "ur3" else {}
+        robot = RobotConfig(args.robot, host=args.host, ur3=ur3)
         cameras = camera_specs(list(args.camera), args.calibration)
     else:
         robot = file.robot.robot_config()
@@ -333,6 +342,8 @@ def preflight(args: argparse.Namespace) -> list[str]:
                 "--denoise-steps: the scripted expert has no denoising steps (use --policy metadp)"
             )
         return problems
+    if args.servo_stream != "python" and args.robot != "ur3":
+        problems.append(f"--servo-stream: the UR3's servo stream; a {args.robot} has none")
     twin_only = {
         "--auto-unlock": args.auto_unlock,
         "--inject-faults": args.inject_faults,
@@ -368,6 +379,25 @@ def preflight(args: argparse.Namespace) -> list[str]:
     return problems
 
 
+def servo_stream_problem(args: argparse.Namespace) -> str | None:
+    """Why ``--servo-stream`` (or the deployment file's ``robot.servo_stream``) cannot be used on the twin, or
+    None. A twin run has the UR client only behind the emulator, and the native stream needs its real-time
+    clock (``--realtime``, which ``--inject-faults`` implies)."""
+    if args.servo_stream == "python" or args.robot in ("ur3", "panda"):
+        return None
+    if args.robot != "sim-ur3":
+        return f"--servo-stream: the UR3's servo stream; {args.robot} has none"
+    if args.backend == "direct":
+        return "--servo-stream native: the direct backend drives the twin robot object, without the UR client"
+    if not (args.realtime or args.inject_faults):
+        return (
+            "--servo-stream native: needs --realtime on the twin (the emulator's lock-step clock runs a "
+            "cycle when the Python servo loop has answered the last frame, which the native stream does not "
+            "report)"
+        )
+    return None
+
+
 def main(args: argparse.Namespace) -> int:
     from metadp_deploy.runtime.episode import EpisodeConfig, EpisodeResult
 
@@ -375,6 +405,8 @@ def main(args: argparse.Namespace) -> int:
     if problems:
         raise UsageError("; ".join(problems))
     file = apply_config(args)
+    if (problem := servo_stream_problem(args)) is not None:
+        raise UsageError(problem)
     device = options.resolve_device(args.device)
     stopped = ""
     emulator: dict[str, Any] | None = None
@@ -409,6 +441,7 @@ def main(args: argparse.Namespace) -> int:
             gui=args.gui,
             auto_unlock=args.auto_unlock,
             on_estop=args.on_estop,
+            servo_stream=args.servo_stream,
         )
         backend = cfg.backend or ("emulator" if cfg.robot == "sim-ur3" else "direct")
         pace_idle = backend == "direct" and not cfg.realtime

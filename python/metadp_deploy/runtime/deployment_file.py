@@ -94,7 +94,8 @@ class RobotSection:
             controller clocks the loop); Panda: franky's control rate, 1..1000.
         realtime_priority: SCHED_FIFO priority of the servo thread (UR3; None: normal scheduling).
         servo_stream: UR3 only: ``"python"`` or ``"native"`` (the Rust servo stream that never takes the GIL,
-            ``UR3Config.servo_stream``).
+            ``UR3Config.servo_stream``); ``sim-ur3``: the UR client's behind the emulator, ``"native"`` with
+            ``run --realtime`` only.
         read_timeout_ms: UR3: the control program stops the arm after this long without a setpoint, 1..200.
         speed_scaling: scales the Cartesian limits of every motion (and the Panda's dynamics factor), (0, 1].
         gripper: the gripper.
@@ -145,7 +146,7 @@ class RobotSection:
                 raise ValueError(f"robot.realtime_priority: expected 1..99, got {self.realtime_priority}")
         if self.servo_stream not in ("python", "native"):
             raise ValueError(f"robot.servo_stream: expected 'python' or 'native', got {self.servo_stream!r}")
-        if self.servo_stream != "python" and self.kind != "ur3":
+        if self.servo_stream != "python" and self.kind not in ("ur3", "sim-ur3"):
             raise ValueError(f"robot.servo_stream: a UR3 setting, the robot is {self.kind}")
         if not 1 <= self.read_timeout_ms <= 200:
             raise ValueError(f"robot.read_timeout_ms: expected 1..200 ms, got {self.read_timeout_ms}")

@@ -27,6 +27,7 @@ from metadp_deploy.data.labels import load_meta_labels
 from metadp_deploy.motion.rotations import matrix_to_pose
 from metadp_deploy.robots.base import GripperState, Robot, RobotState
 from metadp_deploy.robots.ur import UR3, RobotiqGripper
+from metadp_deploy.robots.ur.ur3 import SERVO_STREAMS
 from metadp_deploy.runtime.deployment import (
     DeploymentConfig,
     NodeDevices,
@@ -124,6 +125,10 @@ class TwinRunConfig:
             the TCP pose it starts from; see :class:`metadp_deploy.data.labels.ApproachRule`).
         frames: capture one RGB frame of the first twin camera at the start and after every keypose
             (:attr:`EpisodeResult.frames`, for rollout GIFs).
+        servo_stream: the UR client's servo stream behind the emulator (``UR3Config.servo_stream``):
+            ``"python"`` or ``"native"`` (the Rust thread that never takes the GIL). ``"native"`` needs the
+            emulator backend on its real-time clock (``realtime``): the lock-step clock runs a cycle when the
+            Python client's servo loop has answered the last frame, which the native thread does not report.
     """
 
     robot: str = "sim-ur3"
@@ -148,6 +153,7 @@ class TwinRunConfig:
     recovery: bool = False
     approach: bool = False
     frames: bool = False
+    servo_stream: Literal["python", "native"] = "python"
 
 
 @dataclasses.dataclass
@@ -264,6 +270,7 @@ def twin_nodes(cfg: TwinRunConfig, *, predictor: Predictor | None = None) -> Twi
     backend = cfg.backend or ("emulator" if cfg.robot == "sim-ur3" else "direct")
     if backend == "emulator" and cfg.robot != "sim-ur3":
         raise ValueError(f"backend: the UR emulator drives sim-ur3 only, got robot {cfg.robot!r}")
+    _check_servo_stream(cfg, backend)
     from metadp_deploy.sim.world import SimConfig
 
     # Behind the emulator its clock paces the twin (lock-step or real time); the twin robot object's own
@@ -360,6 +367,23 @@ def twin_nodes(cfg: TwinRunConfig, *, predictor: Predictor | None = None) -> Twi
     return nodes
 
 
+def _check_servo_stream(cfg: TwinRunConfig, backend: str) -> None:
+    """Refuse a servo stream the run cannot use (ValueError naming the field and why)."""
+    if cfg.servo_stream not in SERVO_STREAMS:
+        raise ValueError(f"servo_stream: expected one of {SERVO_STREAMS}, got {cfg.servo_stream!r}")
+    if cfg.servo_stream == "native" and backend != "emulator":
+        raise ValueError(
+            f"servo_stream: the native servo stream is the UR client's; the {backend} backend of "
+            f"{cfg.robot} has none (use the emulator backend of sim-ur3)"
+        )
+    if cfg.servo_stream == "native" and not cfg.realtime:
+        raise ValueError(
+            "servo_stream: the native servo stream needs the emulator's real-time clock (realtime); the "
+            "lock-step clock runs a cycle when the Python servo loop has answered the last frame, which the "
+            "native stream's own thread does not report"
+        )
+
+
 class _TwinUR3(UR3):
     """The project's UR3 client, unchanged, for the lock-step twin: it tells the emulator's lock-step clock
     when its user (the driver's servo loop) waits for the next state frame (the twin run's host gate,
@@ -429,7 +453,7 @@ def _start_emulator(env: Any, lock: Any, cfg: TwinRunConfig) -> tuple[Any, Robot
         # Camera renders hold the twin's lock and pause the emulator's clock for tens of ms: allow late
         # frames, and the longest read timeout the control program accepts.
         client = (_TwinUR3 if clock == "lockstep" else UR3)(
-            emulator.client_config(stale_periods=60.0, read_timeout_ms=200)
+            emulator.client_config(stale_periods=60.0, read_timeout_ms=200, servo_stream=cfg.servo_stream)
         )
         if isinstance(client, _TwinUR3):
             client.on_wait = emulator.controller.wake
