@@ -204,3 +204,66 @@ def test_checkpoint_write_is_atomic(
         save_checkpoint(folder, {"model": to_dict(tiny_cfg)}, {}, {}, trainer_state={"x": 1})
     assert (folder / "model.safetensors").read_bytes() == before  # the old checkpoint is intact
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temporary left
+
+
+@pytest.mark.parametrize("mode", ["cached", "uncached", "naive"])
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_consensus_of_samples_is_the_medoid_of_a_batch_of_the_observation(
+    tmp_path: Path, tiny_cfg: ModelConfig, dataset: SyntheticKeyposeDataset, mode: str, sampler: str
+) -> None:
+    """``samples=K``: K chains of one encoding (views of it) give the rows a real batch of K copies of the
+    observation gives with the same noise, and the keypose is the row whose position has the smallest summed
+    distance to the others, with that row's rotation and gripper."""
+    from metadp_deploy.policy.rotation import matrix_to_quaternion_xyzw, rotation_6d_to_matrix
+
+    policy = MetaDPPolicy.from_checkpoint(_save(tmp_path, tiny_cfg))
+    obs, ee = _observation(dataset)
+    instr = "pick up the red block and put it on the goal"
+    k = 5
+    kp = policy.predict(obs, ee, "grasp", instr, steps=4, seed=3, sampler=sampler, mode=mode, samples=k)  # type: ignore[arg-type]
+    assert kp.samples == k
+    # the reference: the observation copied into a batch of K, encoded and sampled as a batch
+    rgb, pcd = policy._observation(obs)
+    ws = policy.workspace
+    lang, lang_mask = policy.bank.batch([instr] * k, policy.device)
+    args = (
+        rgb[None].repeat(k, 1, 1, 1, 1),
+        ws.normalize(pcd, dim=-3)[None].repeat(k, 1, 1, 1, 1),
+        lang,
+        lang_mask,
+        ws.normalize(torch.as_tensor(ee[:3], dtype=torch.float32))[None].repeat(k, 1),
+    )
+    meta = torch.full((k,), tiny_cfg.meta_labels.index("grasp"), dtype=torch.int64)
+    with torch.inference_mode():
+        res = policy.diffusion.sample(
+            policy.model,
+            policy.model.encode(*args),
+            meta,
+            generator=torch.Generator().manual_seed(3),
+            sampler=sampler,  # type: ignore[arg-type]
+            steps=4,
+        )
+    rows = ws.denormalize(res.pos.float()).double().numpy()
+    assert np.ptp(rows, axis=0).max() > 1e-4, "the K chains should differ"
+    dist = np.linalg.norm(rows[:, None] - rows[None], axis=-1)
+    best = int(np.argmin(dist.sum(axis=1)))
+    np.testing.assert_allclose(kp.position, rows[best], atol=1e-6)
+    quat = matrix_to_quaternion_xyzw(rotation_6d_to_matrix(res.rot6d[best : best + 1].float()))[0]
+    np.testing.assert_allclose(kp.quaternion_xyzw, quat.double().numpy(), atol=1e-5)
+    assert kp.gripper_open == bool(res.open_logit[best] > 0)
+    assert kp.spread == pytest.approx(float(np.median(np.delete(dist[best], best))), abs=1e-6)
+
+
+def test_samples_is_validated_and_one_sample_is_the_plain_prediction(
+    tmp_path: Path, tiny_cfg: ModelConfig, dataset: SyntheticKeyposeDataset
+) -> None:
+    policy = MetaDPPolicy.from_checkpoint(_save(tmp_path, tiny_cfg))
+    obs, ee = _observation(dataset)
+    instr = "pick up the red block and put it on the goal"
+    for bad in (0, 65, 2.5, True, "3"):
+        with pytest.raises(BatchError, match="samples"):
+            policy.predict(obs, ee, "grasp", instr, steps=4, seed=3, samples=bad)  # type: ignore[arg-type]
+    one = policy.predict(obs, ee, "grasp", instr, steps=4, seed=3, sampler="ddim", samples=1)
+    plain = policy.predict(obs, ee, "grasp", instr, steps=4, seed=3, sampler="ddim")
+    np.testing.assert_array_equal(one.position, plain.position)
+    assert one.samples == 1 and one.spread == 0.0

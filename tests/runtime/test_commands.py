@@ -54,6 +54,10 @@ def test_run_rejects_bad_arguments() -> None:
     # usage errors exit 2 (docs/cli.md)
     assert cli.main(["-q", "run", "--episodes", "0"]) == 2
     assert cli.main(["-q", "run", "--max-keyposes", "30"]) == 2
+    assert cli.main(["-q", "run", "--samples", "65"]) == 2
+    assert cli.main(["-q", "run", "--policy", "expert", "--samples", "3"]) == 2
+    assert cli.main(["-q", "eval", "--samples", "-1"]) == 2
+    assert cli.main(["-q", "bench", "e2e", "--samples", "100"]) == 2
     # auto-unlock and fault injection are for the twin only: refused with an error for a real arm
     assert cli.main(["-q", "run", "--robot", "ur3", "--host", "127.0.0.1", "--auto-unlock"]) == 2
     assert cli.main(["-q", "run", "--robot", "panda", "--host", "127.0.0.1", "--inject-faults"]) == 2

@@ -99,6 +99,7 @@ BAD = [
     (("cameras", 0), "serial", " ", "cameras.serial"),
     (("cameras", 0), "name", "front camera", "cameras.name"),
     (("policy",), "steps", -3, "policy.steps"),
+    (("policy",), "samples", 65, "policy.samples"),
     (("policy",), "kind", "expert", "policy.kind"),
     (("policy",), "accept_twin_checkpoint", 1, "policy.accept_twin_checkpoint"),
     (("run",), "episodes", 0, "run.episodes"),

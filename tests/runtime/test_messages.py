@@ -66,6 +66,7 @@ SAMPLES = [
     PredictRequest(
         meta_label="grasp", instruction="insert the peg", ee_pose=POSE, ee_open=1.0, steps=10, seed=3
     ),
+    PredictRequest(meta_label="grasp", instruction="insert", ee_pose=POSE, ee_open=1.0, samples=5),
     PredictReply(
         pose=POSE,
         gripper_open=True,
@@ -109,6 +110,14 @@ def _target(**kw: object) -> MotionTarget:
         (_target(frame="camera"), "frame"),
         (_target(max_linear_velocity=float("inf")), "finite"),
         (_target(gripper_open=1), "boolean"),
+        (
+            PredictRequest(meta_label="grasp", instruction="i", ee_pose=POSE, ee_open=1.0, samples=65),
+            "samples",
+        ),
+        (
+            PredictRequest(meta_label="grasp", instruction="i", ee_pose=POSE, ee_open=1.0, samples=-1),
+            "samples",
+        ),
     ],
 )
 def test_invalid_fields_are_refused_at_encode(msg: MotionTarget, match: str) -> None:

@@ -13,7 +13,7 @@ from metadp_deploy.policy.config import preset
 from metadp_deploy.policy.language import InstructionBank
 from metadp_deploy.policy.model import MetaDPModel
 from metadp_deploy.runtime.messages import CameraFrame, PredictRequest
-from metadp_deploy.runtime.predictor import MetaDPPredictor, frames_to_observation
+from metadp_deploy.runtime.predictor import DEFAULT_SAMPLES, MetaDPPredictor, frames_to_observation
 
 
 def _frames(rng: np.random.Generator, names: tuple[str, ...]) -> dict[str, CameraFrame]:
@@ -62,9 +62,14 @@ def test_fused_normalisation_gives_the_same_keypose() -> None:
     )
     pose, opened = pred.infer(obs, req)
     raw = Observation(rgb=rgb, pcd=pcd, camera_names=cfg.camera_names)
-    kp = policy.predict(raw, ee, "grasp", "pick up the cube", steps=2, seed=3)
+    kp = policy.predict(raw, ee, "grasp", "pick up the cube", steps=2, seed=3, samples=DEFAULT_SAMPLES)
     np.testing.assert_array_equal(pose[:3], kp.position)
     assert opened == kp.gripper_open
+    # A request's own ``samples`` overrides the node's default (1: a single sample).
+    one, _ = pred.infer(obs, dataclasses.replace(req, samples=1))
+    single = policy.predict(raw, ee, "grasp", "pick up the cube", steps=2, seed=3)
+    np.testing.assert_array_equal(one[:3], single.position)
+    assert not np.array_equal(one[:3], pose[:3])
     # The node's call path is the same two steps.
     pose2, _, t_obs, t_policy = pred(frames, req)
     np.testing.assert_array_equal(pose2, pose)

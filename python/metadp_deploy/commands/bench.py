@@ -7,7 +7,13 @@ import json
 import sys
 from pathlib import Path
 
-from metadp_deploy.commands.options import add_denoise_steps, add_json, denoise_steps_problem
+from metadp_deploy.commands.options import (
+    add_denoise_steps,
+    add_json,
+    add_samples,
+    denoise_steps_problem,
+    samples_problem,
+)
 
 HELP = "benchmark the runtime: e2e (per-stage keypose latency), transport (Zenoh), servo (loop jitter)"
 
@@ -17,6 +23,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keyposes", type=int, default=20, help="e2e: keyposes to time (default 20)")
     parser.add_argument("--checkpoint", type=Path, help="e2e: checkpoint (default: the packaged one)")
     add_denoise_steps(parser, "e2e: denoising steps per keypose")
+    add_samples(parser)
     parser.add_argument(
         "--threads", type=int, default=0, help="e2e: torch threads for the policy (default 0: torch's)"
     )
@@ -52,6 +59,8 @@ def main(args: argparse.Namespace) -> int:
     ]
     if (problem := denoise_steps_problem(args.denoise_steps)) is not None:
         problems.append(problem)
+    if (problem := samples_problem(args.samples)) is not None:
+        problems.append(problem)
     if args.threads < 0:
         problems.append(f"--threads: expected >= 0 (0: torch's default), got {args.threads}")
     if problems:
@@ -59,7 +68,11 @@ def main(args: argparse.Namespace) -> int:
     result: dict[str, object]
     if args.what == "e2e":
         result = bench.bench_e2e(
-            args.keyposes, checkpoint=args.checkpoint, denoise_steps=args.denoise_steps, threads=args.threads
+            args.keyposes,
+            checkpoint=args.checkpoint,
+            denoise_steps=args.denoise_steps,
+            threads=args.threads,
+            samples=args.samples,
         )
     elif args.what == "transport":
         result = dict(bench.bench_transport(args.messages, shared_memory=not args.no_shm))

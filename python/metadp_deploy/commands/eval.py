@@ -46,6 +46,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--policy", choices=("metadp", "expert"), default="metadp", help="policy (default metadp)"
     )
     options.add_denoise_steps(parser)
+    options.add_samples(parser)
     options.add_device(parser)
     parser.add_argument(
         "--backend",
@@ -106,6 +107,12 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError(f"--episodes/--runs: expected >= 1, got {args.episodes}/{args.runs}")
     if (problem := options.denoise_steps_problem(args.denoise_steps)) is not None:
         raise UsageError(problem)
+    if (problem := options.samples_problem(args.samples)) is not None:
+        raise UsageError(problem)
+    if args.policy == "expert" and (args.samples or args.denoise_steps):
+        raise UsageError(
+            "--samples/--denoise-steps: the scripted expert draws no samples (use --policy metadp)"
+        )
     device = options.resolve_device(args.device)
     out_dir: Path | None = args.out
     report_dir: Path | None = args.report if args.report is not None else out_dir
@@ -119,7 +126,8 @@ def main(args: argparse.Namespace) -> int:
     backend: Literal["direct", "emulator"] = args.backend if args.robot == "sim-ur3" else "direct"
     info = None
     if out_dir is not None:
-        info = ev.EvalInfo(out_dir / "eval_info.json", ev.settings_of(args, backend=backend))
+        settings = ev.settings_of(args, backend=backend, samples=options.effective_samples(args.samples))
+        info = ev.EvalInfo(out_dir / "eval_info.json", settings)
     records: list[dict[str, Any]] = []
     todo: dict[tuple[str, int], tuple[int, ...]] = {}
     for task in tasks:
@@ -177,7 +185,7 @@ def main(args: argparse.Namespace) -> int:
                     policy=args.policy,
                     checkpoint=args.checkpoint,
                     device=device,
-                    episode=EpisodeConfig(steps=args.denoise_steps),
+                    episode=EpisodeConfig(steps=args.denoise_steps, samples=args.samples),
                     backend=backend,
                     recovery=args.recovery,
                     approach=args.approach,

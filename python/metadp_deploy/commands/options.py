@@ -84,6 +84,29 @@ def denoise_steps_problem(value: int) -> str | None:
     return None if value >= 0 else f"--denoise-steps: expected >= 0 (0: the checkpoint's), got {value}"
 
 
+def add_samples(parser: argparse.ArgumentParser) -> None:
+    """``--samples`` (0: the policy node's default); check it with :func:`samples_problem`."""
+    parser.add_argument(
+        "--samples",
+        type=int,
+        default=0,
+        help="keyposes the policy samples per step, of which it returns the consensus (0: the policy's "
+        "default, 5; 1: a single sample)",
+    )
+
+
+def samples_problem(value: int) -> str | None:
+    """The usage problem of a ``--samples`` value, or None when it is valid."""
+    return None if 0 <= value <= 64 else f"--samples: expected 0..64 (0: the policy's default), got {value}"
+
+
+def effective_samples(value: int) -> int:
+    """The samples a ``--samples`` value means (0: the policy node's default)."""
+    from metadp_deploy.runtime.predictor import DEFAULT_SAMPLES
+
+    return value or DEFAULT_SAMPLES
+
+
 def add_recovery(parser: argparse.ArgumentParser) -> None:
     """``--recovery``: follow the task's recovery rules (off by default)."""
     parser.add_argument(

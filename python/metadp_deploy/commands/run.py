@@ -62,6 +62,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="metadp (the checkpoint) or expert (the twin's scripted expert, a reference run)",
     )
     options.add_denoise_steps(parser)
+    options.add_samples(parser)
     parser.add_argument(
         "--max-keyposes", type=int, default=25, help="keyposes per episode at most (default 25)"
     )
@@ -191,6 +192,7 @@ FILE_FLAGS = {
     ("policy", "checkpoint"): "checkpoint",
     ("policy", "device"): "device",
     ("policy", "steps"): "denoise_steps",
+    ("policy", "samples"): "samples",
     ("run", "task"): "task",
     ("run", "instruction"): "instruction",
     ("run", "episodes"): "episodes",
@@ -301,7 +303,9 @@ def hardware_config(args: argparse.Namespace, file: Any = None) -> Any:
             instruction=args.instruction or "",
             episodes=args.episodes,
             seed=args.seed,
-            episode=EpisodeConfig(max_keyposes=args.max_keyposes, steps=args.denoise_steps),
+            episode=EpisodeConfig(
+                max_keyposes=args.max_keyposes, steps=args.denoise_steps, samples=args.samples
+            ),
             on_estop=args.on_estop,
             recovery=args.recovery,
             approach=args.approach,
@@ -323,6 +327,8 @@ def preflight(args: argparse.Namespace) -> list[str]:
         problems.append(f"--max-keyposes: expected 1..25, got {args.max_keyposes}")
     if (problem := options.denoise_steps_problem(args.denoise_steps)) is not None:
         problems.append(problem)
+    if (problem := options.samples_problem(args.samples)) is not None:
+        problems.append(problem)
     if args.checkpoint is not None and not args.checkpoint.is_dir():
         problems.append(f"--checkpoint: {args.checkpoint} is not a folder")
     if args.record is not None and args.record.exists() and not args.force:
@@ -341,6 +347,8 @@ def preflight(args: argparse.Namespace) -> list[str]:
             problems.append(
                 "--denoise-steps: the scripted expert has no denoising steps (use --policy metadp)"
             )
+        if args.policy == "expert" and args.samples:
+            problems.append("--samples: the scripted expert draws no samples (use --policy metadp)")
         return problems
     if args.servo_stream != "python" and args.robot != "ur3":
         problems.append(f"--servo-stream: the UR3's servo stream; a {args.robot} has none")
@@ -433,7 +441,9 @@ def main(args: argparse.Namespace) -> int:
             policy=args.policy,
             checkpoint=args.checkpoint,
             device=device,
-            episode=EpisodeConfig(max_keyposes=args.max_keyposes, steps=args.denoise_steps),
+            episode=EpisodeConfig(
+                max_keyposes=args.max_keyposes, steps=args.denoise_steps, samples=args.samples
+            ),
             realtime=args.realtime,
             recovery=args.recovery,
             approach=args.approach,

@@ -32,7 +32,10 @@ from metadp_deploy.policy.model import MetaDPModel, SampleMode
 from metadp_deploy.policy.normalization import Workspace
 from metadp_deploy.policy.rotation import matrix_to_quaternion_xyzw, rotation_6d_to_matrix
 
-__all__ = ["Keypose", "MetaDPPolicy", "Observation", "PolicyOutputError"]
+__all__ = ["MAX_SAMPLES", "Keypose", "MetaDPPolicy", "Observation", "PolicyOutputError"]
+
+#: The most denoising chains :meth:`MetaDPPolicy.predict` runs for one keypose (its ``samples``).
+MAX_SAMPLES = 64
 
 logger = logging.getLogger(__name__)
 
@@ -71,6 +74,9 @@ class Keypose:
         meta_label / instruction: what it was conditioned on.
         steps: denoising steps run; sampler: ``ddpm`` / ``ddim``.
         timings: seconds spent in ``encode`` and ``denoise``.
+        samples: keyposes sampled for this one (the consensus of :meth:`MetaDPPolicy.predict`; 1: a single
+            sample).
+        spread: median distance of the samples' positions from the chosen one, m (0 for one sample).
     """
 
     position: NDArray[np.float64]
@@ -82,6 +88,8 @@ class Keypose:
     steps: int
     sampler: str
     timings: dict[str, float]
+    samples: int = 1
+    spread: float = 0.0
 
     @property
     def pose(self) -> NDArray[np.float64]:
@@ -180,8 +188,15 @@ class MetaDPPolicy:
         seed: int | None = None,
         sampler: Literal["ddpm", "ddim"] | None = None,
         mode: SampleMode = "cached",
+        samples: int = 1,
     ) -> Keypose:
         """Predict the next keypose.
+
+        With ``samples = K > 1`` it runs K denoising chains of the same encoded observation in one batch (K
+        initial noise draws) and returns the **consensus**: the sample whose position has the smallest summed
+        distance to the others' (the medoid; ties to the lowest index), with that sample's rotation and
+        gripper. A chain that lands far from the others (a sample of another mode of the distribution, or
+        an outlier) is never chosen unless most of them agree with it.
 
         Args:
             observation: the current cameras.
@@ -192,12 +207,15 @@ class MetaDPPolicy:
             seed: seed of this prediction's noise (default: the policy's generator, see :meth:`reset`).
             sampler: ``ddpm`` (default) or ``ddim``.
             mode: ``cached`` (default, fast), ``uncached`` or ``naive`` (reference paths, same result).
+            samples: chains to draw, 1..64 (1: a single sample).
 
         Raises:
             BatchError: a malformed observation/pose, an unknown meta label.
             UnknownInstructionError: no embedding can be made for the instruction.
             PolicyOutputError: the network produced NaN/inf.
         """
+        if type(samples) is not int or not 1 <= samples <= MAX_SAMPLES:
+            raise BatchError(f"samples: expected an integer in 1..{MAX_SAMPLES}, got {samples!r}")
         rgb, pcd = self._observation(observation)
         pose = check_poses(
             "ee_pose",
@@ -216,8 +234,15 @@ class MetaDPPolicy:
         ee_b = self.workspace.normalize(pose[:3])[None].to(dev)
         gen = self._generator if seed is None else torch.Generator(device="cpu").manual_seed(seed)
         t0 = time.perf_counter()
-        args = (rgb_b, pcd_b, lang, lang_mask, ee_b)
+        args: tuple[Any, ...] = (rgb_b, pcd_b, lang, lang_mask, ee_b)
         ctx = None if mode == "naive" else self.model.encode(*args)
+        if samples > 1:
+            meta = meta.expand(samples)
+            if ctx is not None:
+                # the step-independent keys/values once for the observation, then K views of them
+                ctx = (self.model.prepare_cache(ctx) if mode == "cached" else ctx).expand(samples)
+            else:
+                args = tuple(None if a is None else a.expand(samples, *a.shape[1:]) for a in args)
         t1 = time.perf_counter()
         res = self.diffusion.sample(
             self.model, ctx, meta, generator=gen, sampler=sampler, steps=steps, mode=mode, encode_args=args
@@ -226,11 +251,18 @@ class MetaDPPolicy:
         out = torch.cat([res.pos, res.rot6d, res.open_logit[:, None]], dim=1)
         if not bool(torch.isfinite(out).all()):
             raise PolicyOutputError(f"the network produced a non-finite keypose {out.flatten().tolist()}")
-        position = self.workspace.denormalize(res.pos.float().cpu())[0].double().numpy()
-        quat = matrix_to_quaternion_xyzw(rotation_6d_to_matrix(res.rot6d.float().cpu()))[0].double().numpy()
+        positions = self.workspace.denormalize(res.pos.float().cpu()).double().numpy()  # (K, 3)
+        dist = np.linalg.norm(positions[:, None] - positions[None], axis=-1)  # (K, K)
+        best = int(np.argmin(dist.sum(axis=1)))
+        position = positions[best]
+        quat = (
+            matrix_to_quaternion_xyzw(rotation_6d_to_matrix(res.rot6d[best : best + 1].float().cpu()))[0]
+            .double()
+            .numpy()
+        )
         if not (np.isfinite(position).all() and np.isfinite(quat).all()):
             raise PolicyOutputError("the predicted rotation is degenerate (6D halves parallel)")
-        p_open = float(torch.sigmoid(res.open_logit.float())[0])
+        p_open = float(torch.sigmoid(res.open_logit[best].float()))
         kind = sampler or self.cfg.diffusion.sampler
         n = (
             steps
@@ -247,6 +279,8 @@ class MetaDPPolicy:
             steps=n,
             sampler=kind,
             timings={"encode": t1 - t0, "denoise": t2 - t1},
+            samples=samples,
+            spread=float(np.median(np.delete(dist[best], best))) if samples > 1 else 0.0,
         )
 
     def describe(self) -> dict[str, Any]:

@@ -88,6 +88,43 @@ class SceneContext:
     def cached(self) -> bool:
         return self.lang_kv is not None
 
+    def expand(self, k: int) -> SceneContext:
+        """The context of a one-observation batch repeated ``k`` times along the batch (views, no copies):
+        ``k`` denoising chains of the same observation, e.g. for a consensus of samples.
+
+        Raises:
+            ValueError: the batch is not 1, or ``k < 1``.
+        """
+        if k < 1:
+            raise ValueError(f"k: expected >= 1, got {k}")
+        if self.feats.shape[0] != 1:
+            raise ValueError(f"expand: needs a batch of one observation, got {self.feats.shape[0]}")
+
+        def rep(t: torch.Tensor) -> torch.Tensor:
+            return t.expand(k, *t.shape[1:])
+
+        def opt(t: torch.Tensor | None) -> torch.Tensor | None:
+            return None if t is None else rep(t)
+
+        def pair(p: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+            return rep(p[0]), rep(p[1])
+
+        return SceneContext(
+            feats=rep(self.feats),
+            pos=rep(self.pos),
+            rope=pair(self.rope),
+            mask=opt(self.mask),
+            fps_feats=rep(self.fps_feats),
+            fps_rope=pair(self.fps_rope),
+            fps_mask=opt(self.fps_mask),
+            lang=rep(self.lang),
+            lang_mask=opt(self.lang_mask),
+            ee=opt(self.ee),
+            cross_kv=None if self.cross_kv is None else [pair(kv) for kv in self.cross_kv],
+            lang_kv=None if self.lang_kv is None else pair(self.lang_kv),
+            self0_kv=None if self.self0_kv is None else pair(self.self0_kv),
+        )
+
 
 class FiLMBlock(nn.Module):
     """A relative attention layer followed by a feed-forward layer, both FiLM-modulated on their input."""

@@ -173,7 +173,12 @@ E2E_STAGES = ("camera", "preprocessing", "policy", "plan", "ik", "submit", "firs
 
 
 def bench_e2e(
-    steps: int = 20, *, checkpoint: Path | None = None, denoise_steps: int = 0, threads: int = 0
+    steps: int = 20,
+    *,
+    checkpoint: Path | None = None,
+    denoise_steps: int = 0,
+    threads: int = 0,
+    samples: int = 0,
 ) -> dict[str, Any]:
     """Frame → first setpoint on the twin UR3 (peg-insertion) with a checkpoint: p50/p99 (ms) per stage
     over ``steps`` keyposes, and the total from a frame in hand to the first setpoint.
@@ -260,6 +265,7 @@ def bench_e2e(
                 ee_open=1.0,
                 steps=denoise_steps,
                 seed=i,
+                samples=samples,
             )
             pred.infer(obs, req)
             t3 = time.perf_counter()
@@ -299,5 +305,6 @@ def bench_e2e(
     out["image_size"] = list(pred.image_size)
     out["cameras"] = list(pred.camera_names)
     out["denoise_steps"] = denoise_steps or "checkpoint"
+    out["samples"] = samples or pred.samples
     out["torch_threads"] = torch.get_num_threads()
     return out

@@ -309,6 +309,8 @@ class PolicySection:
         checkpoint: checkpoint folder (None: the packaged default, trained on the twin).
         device: torch device (``auto``: CUDA if present).
         steps: denoising steps (0: the checkpoint's default).
+        samples: keyposes sampled per step, of which the policy returns the consensus (0: the policy's
+            default, ``runtime.predictor.DEFAULT_SAMPLES``; 1: a single sample), 0..64.
         accept_twin_checkpoint: let a checkpoint trained on the twin (or of unknown origin) drive a real arm.
     """
 
@@ -316,11 +318,14 @@ class PolicySection:
     checkpoint: Path | None = None
     device: str = "auto"
     steps: int = 0
+    samples: int = 0
     accept_twin_checkpoint: bool = False
 
     def __post_init__(self) -> None:
         if not 0 <= self.steps <= 1000:
             raise ValueError(f"policy.steps: expected 0..1000, got {self.steps}")
+        if not 0 <= self.samples <= 64:
+            raise ValueError(f"policy.samples: expected 0..64, got {self.samples}")
         if not self.device:
             raise ValueError("policy.device: expected auto, cpu or cuda[:N]")
 

@@ -85,6 +85,8 @@ class EpisodeConfig:
     Attributes:
         max_keyposes: stop after this many keyposes (the paper's evaluation uses 25).
         steps: denoising steps (0: the checkpoint's default).
+        samples: keyposes the policy samples per step, of which it returns the consensus (0: the policy
+            node's default, ``runtime.predictor.DEFAULT_SAMPLES``; 1: a single sample).
         predict_timeout: longest wait for the policy, s.
         motion_timeout: longest wait for a motion (including the gripper), s.
         max_frame_age: frames older than this are not used by the policy, s.
@@ -92,6 +94,7 @@ class EpisodeConfig:
 
     max_keyposes: int = 25
     steps: int = 0
+    samples: int = 0
     predict_timeout: float = 120.0
     motion_timeout: float = 60.0
     max_frame_age: float = 2.0
@@ -349,6 +352,7 @@ class EpisodeRunner:
                     steps=cfg.steps,
                     seed=seed * 1000 + step,
                     max_frame_age=cfg.max_frame_age,
+                    samples=cfg.samples,
                 )
                 t0 = time.perf_counter()
                 reply = ctl.predict(req, timeout=cfg.predict_timeout)

@@ -47,9 +47,10 @@ RESUME_KEYS = (
     "seed",
     "recovery",
     "approach",
+    "samples",
 )
 #: Settings added after eval_info files were first written: a file without the key ran with this value.
-RESUME_DEFAULTS: dict[str, Any] = {"approach": False}
+RESUME_DEFAULTS: dict[str, Any] = {"approach": False, "samples": 1}
 
 
 def episode_record(res: EpisodeResult, *, task: str, run: int) -> dict[str, Any]:

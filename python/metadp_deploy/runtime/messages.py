@@ -478,6 +478,8 @@ class PredictRequest(Message):
         instruction: language instruction.
         steps: denoising steps (0: the checkpoint's default).
         seed: sampling seed (-1: none).
+        samples: keyposes to sample, of which the policy returns the consensus (0: the policy node's
+            default; see ``MetaDPPolicy.predict``); at most 64.
         ee_pose: ``(7,)`` current TCP pose in the base frame.
         ee_open: current gripper openness (1 open, 0 closed).
         max_frame_age: frames older than this (s) are refused by the policy node.
@@ -491,6 +493,7 @@ class PredictRequest(Message):
     steps: int = 0
     seed: int = -1
     max_frame_age: float = 1.0
+    samples: int = 0
 
     def validate(self) -> None:
         super().validate()
@@ -502,6 +505,7 @@ class PredictRequest(Message):
         _int("steps", self.steps, lo=0, hi=1000)
         _int("seed", self.seed)
         _finite("max_frame_age", self.max_frame_age, lo=0.0)
+        _int("samples", self.samples, lo=0, hi=64)
 
 
 @dataclasses.dataclass

@@ -24,7 +24,14 @@ from metadp_deploy.runtime.messages import CameraFrame, PredictRequest
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ExpertPredictor", "MetaDPPredictor", "frames_to_observation"]
+__all__ = ["DEFAULT_SAMPLES", "ExpertPredictor", "MetaDPPredictor", "frames_to_observation"]
+
+#: Keyposes the policy node samples per request unless the request asks otherwise
+#: (``PredictRequest.samples``); it returns their consensus (``MetaDPPolicy.predict``). On the twin's
+#: peg-insertion, seeds 1000-1024, the shipped checkpoint succeeded in 12/25 episodes with one sample and
+#: 19/25 with the consensus of 5: one sample of 5 often lands 10-180 mm from the others (runtime/README.md,
+#: "Consensus of samples").
+DEFAULT_SAMPLES = 5
 
 
 def frames_to_observation(
@@ -61,11 +68,21 @@ class MetaDPPredictor:
         policy: a loaded ``metadp_deploy.policy.MetaDPPolicy``.
         observation: the preprocessing (None: the policy's, from its checkpoint).
         sampler: ``"ddpm"`` or ``"ddim"`` (None: the policy's default).
+        samples: keyposes sampled per request when the request leaves it to the node (its ``samples`` 0),
+            1..64; the consensus is returned.
     """
 
     def __init__(
-        self, policy: Any, *, observation: ObservationConfig | None = None, sampler: str | None = None
+        self,
+        policy: Any,
+        *,
+        observation: ObservationConfig | None = None,
+        sampler: str | None = None,
+        samples: int = DEFAULT_SAMPLES,
     ) -> None:
+        if type(samples) is not int or not 1 <= samples <= 64:
+            raise ValueError(f"samples: expected an integer in 1..64, got {samples!r}")
+        self.samples = samples
         self.policy = policy
         self.camera_names: tuple[str, ...] = tuple(policy.cfg.camera_names)
         self.observation: ObservationConfig = observation or policy.observation
@@ -100,6 +117,7 @@ class MetaDPPredictor:
                 steps=request.steps or None,
                 seed=None if request.seed < 0 else request.seed,
                 sampler=self.sampler,
+                samples=request.samples or self.samples,
             )
         pose = np.concatenate(
             [np.asarray(kp.position, np.float64), np.asarray(kp.quaternion_xyzw, np.float64)]
