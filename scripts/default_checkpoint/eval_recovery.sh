@@ -14,7 +14,8 @@ run() {  # name, then the extra options
     $MDP eval --robot sim-ur3 --backend direct --episodes 25 --runs 1 --seed 1000 --out "$WORK/$name" "$@"
     cp "$WORK/$name/eval_info.json" "$HERE/eval_$name.json"
 }
-run recovery_off
-run recovery_on --recovery
-run approach_on --approach
-run recovery_approach_on --recovery --approach
+# One sample per keypose, as these were measured before the consensus of samples (eval_samples.sh).
+run recovery_off --samples 1 --no-approach
+run recovery_on --samples 1 --no-approach --recovery
+run approach_on --samples 1 --approach
+run recovery_approach_on --samples 1 --recovery --approach

@@ -87,6 +87,10 @@ def test_eval_info_resumes_only_with_the_same_settings(tmp_path: Path) -> None:
     assert ev.EvalInfo(path, {**settings, "approach": False}).done("peg-insertion", 0) == {1000, 1001}
     with pytest.raises(ValueError, match=r"settings\.approach.*False.*True"):
         ev.EvalInfo(path, {**settings, "approach": True})
+    # ... and with one sample per keypose (before the consensus of samples)
+    assert ev.EvalInfo(path, {**settings, "samples": 1}).done("peg-insertion", 0) == {1000, 1001}
+    with pytest.raises(ValueError, match=r"settings\.samples.*1.*16"):
+        ev.EvalInfo(path, {**settings, "samples": 16})
     path.write_text("{not json")
     with pytest.raises(ValueError, match=r"not a readable eval_info\.json"):
         ev.EvalInfo(path, settings)

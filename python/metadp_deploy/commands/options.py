@@ -91,7 +91,7 @@ def add_samples(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=0,
         help="keyposes the policy samples per step, of which it returns the consensus (0: the policy's "
-        "default, 5; 1: a single sample)",
+        "default, 16; 1: a single sample)",
     )
 
 
@@ -118,12 +118,14 @@ def add_recovery(parser: argparse.ArgumentParser) -> None:
 
 
 def add_approach(parser: argparse.ArgumentParser) -> None:
-    """``--approach``: follow the task's approach rules (off by default)."""
+    """``--approach`` / ``--no-approach``: follow the task's approach rules (on by default)."""
     parser.add_argument(
         "--approach",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=True,
         help="follow the task's approach rules (meta_labels.toml: a stage's keypose keeps parts of the TCP "
-        "pose it starts from, e.g. peg-insertion's release goes straight down where pre-release arrived)",
+        "pose it starts from, e.g. peg-insertion's release goes straight down where pre-release arrived); "
+        "on by default, --no-approach runs the keyposes as predicted",
     )
 
 

@@ -28,10 +28,10 @@ __all__ = ["DEFAULT_SAMPLES", "ExpertPredictor", "MetaDPPredictor", "frames_to_o
 
 #: Keyposes the policy node samples per request unless the request asks otherwise
 #: (``PredictRequest.samples``); it returns their consensus (``MetaDPPolicy.predict``). On the twin's
-#: peg-insertion, seeds 1000-1024, the shipped checkpoint succeeded in 12/25 episodes with one sample and
-#: 19/25 with the consensus of 5: one sample of 5 often lands 10-180 mm from the others (runtime/README.md,
-#: "Consensus of samples").
-DEFAULT_SAMPLES = 5
+#: peg-insertion (seeds 1000-1024, direct backend) the shipped checkpoint succeeded in 12/25 episodes with
+#: one sample, 18-19/25 with 3 or 5, 22/25 with 9 or 16 and 23/25 with 32: one sample often lands 10-180 mm
+#: from the others. 16 costs about 3x one sample's policy time (runtime/README.md, "Consensus of samples").
+DEFAULT_SAMPLES = 16
 
 
 def frames_to_observation(
