@@ -29,3 +29,7 @@ run direct_s5_both --samples 5 --recovery --approach
 $MDP eval --robot sim-ur3 --backend emulator --episodes 25 --runs 5 --seed 1000 --videos failures \
     --out "$WORK/emulator_default"
 cp "$WORK/emulator_default/eval_info.json" "$HERE/eval_samples/emulator_default.json"
+# ... and with 32 samples.
+$MDP eval --robot sim-ur3 --backend emulator --episodes 25 --runs 5 --seed 1000 --videos failures \
+    --samples 32 --out "$WORK/emulator_s32"
+cp "$WORK/emulator_s32/eval_info.json" "$HERE/eval_samples/emulator_s32.json"
