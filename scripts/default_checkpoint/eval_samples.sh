@@ -29,6 +29,10 @@ run direct_s5_both --samples 5 --recovery --approach
 $MDP eval --robot sim-ur3 --backend emulator --episodes 25 --runs 5 --seed 1000 --videos failures \
     --out "$WORK/emulator_default"
 cp "$WORK/emulator_default/eval_info.json" "$HERE/eval_samples/emulator_default.json"
+# ... the defaults on seeds no choice was made on (5000 + r*100000 + i).
+$MDP eval --robot sim-ur3 --backend emulator --episodes 25 --runs 5 --seed 5000 --videos none \
+    --out "$WORK/emulator_default_seed5000"
+cp "$WORK/emulator_default_seed5000/eval_info.json" "$HERE/eval_samples/emulator_default_seed5000.json"
 # ... and with 32 samples.
 $MDP eval --robot sim-ur3 --backend emulator --episodes 25 --runs 5 --seed 1000 --videos failures \
     --samples 32 --out "$WORK/emulator_s32"

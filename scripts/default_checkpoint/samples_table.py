@@ -49,20 +49,22 @@ def table(rows: list[dict[str, Any]]) -> str:
 
     def key(r: dict[str, Any]) -> tuple[Any, ...]:
         s = r["settings"]
-        return (s["backend"], s.get("recovery", False), s.get("approach", False), s.get("samples", 1))
+        rules = (s.get("recovery", False), s.get("approach", False))
+        return (s["backend"], s["seed"], *rules, s.get("samples", 1))
 
     lines = [
-        "| backend | samples | approach | recovery | success | runs | failures (cause: count) "
+        "| backend | first seed | samples | approach | recovery | success | runs | failures (cause: count) "
         "| pre-release vs expert, median / p90 mm |",
-        "|---|---:|:---:|:---:|---:|---|---|---|",
+        "|---|---:|---:|:---:|:---:|---:|---|---|---|",
     ]
     for r in sorted(rows, key=key):
         s = r["settings"]
         causes = ", ".join(f"{c} {n}" for c, n in r["causes"].most_common()) or "—"
         runs = " ".join(f"{x:.2f}" for x in r["runs"])
         lines.append(
-            f"| {s['backend']} | {s.get('samples', 1)} | {'on' if s.get('approach') else 'off'} "
-            f"| {'on' if s.get('recovery') else 'off'} | **{r['successes']}/{r['episodes']}** | {runs} "
+            f"| {s['backend']} | {s['seed']} | {s.get('samples', 1)} "
+            f"| {'on' if s.get('approach') else 'off'} | {'on' if s.get('recovery') else 'off'} "
+            f"| **{r['successes']}/{r['episodes']}** | {runs} "
             f"| {causes} | {r['pre_median']:.1f} / {r['pre_p90']:.1f} |"
         )
     return "\n".join(lines)
