@@ -97,7 +97,11 @@ def add_samples(parser: argparse.ArgumentParser) -> None:
 
 def samples_problem(value: int) -> str | None:
     """The usage problem of a ``--samples`` value, or None when it is valid."""
-    return None if 0 <= value <= 64 else f"--samples: expected 0..64 (0: the policy's default), got {value}"
+    from metadp_deploy.runtime.messages import MAX_SAMPLES
+
+    if 0 <= value <= MAX_SAMPLES:
+        return None
+    return f"--samples: expected 0..{MAX_SAMPLES} (0: the policy's default), got {value}"
 
 
 def effective_samples(value: int) -> int:

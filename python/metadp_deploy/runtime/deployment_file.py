@@ -30,6 +30,7 @@ from metadp_deploy.config import ConfigError, from_dict, load_toml
 from metadp_deploy.motion.linear import CartesianLimits
 from metadp_deploy.robots.factory import REAL_ROBOTS, ROBOT_KINDS, RobotConfig
 from metadp_deploy.runtime.driver import DriverConfig
+from metadp_deploy.runtime.messages import MAX_SAMPLES
 from metadp_deploy.runtime.safety import SafetyConfig
 
 __all__ = [
@@ -310,7 +311,7 @@ class PolicySection:
         device: torch device (``auto``: CUDA if present).
         steps: denoising steps (0: the checkpoint's default).
         samples: keyposes sampled per step, of which the policy returns the consensus (0: the policy's
-            default, ``runtime.predictor.DEFAULT_SAMPLES``; 1: a single sample), 0..64.
+            default, ``runtime.predictor.DEFAULT_SAMPLES``; 1: a single sample), 0..``MAX_SAMPLES``.
         accept_twin_checkpoint: let a checkpoint trained on the twin (or of unknown origin) drive a real arm.
     """
 
@@ -324,8 +325,8 @@ class PolicySection:
     def __post_init__(self) -> None:
         if not 0 <= self.steps <= 1000:
             raise ValueError(f"policy.steps: expected 0..1000, got {self.steps}")
-        if not 0 <= self.samples <= 64:
-            raise ValueError(f"policy.samples: expected 0..64, got {self.samples}")
+        if not 0 <= self.samples <= MAX_SAMPLES:
+            raise ValueError(f"policy.samples: expected 0..{MAX_SAMPLES}, got {self.samples}")
         if not self.device:
             raise ValueError("policy.device: expected auto, cpu or cuda[:N]")
 

@@ -60,6 +60,9 @@ SCHEMA_VERSION = 1
 MAGIC = b"MDP1"
 DEFAULT_NAMESPACE = "metadp"
 
+#: The most keyposes a :class:`PredictRequest` may ask the policy to sample (``samples``).
+MAX_SAMPLES = 64
+
 #: Frame names accepted in messages.
 WORLD_FRAME = "world"
 BASE_FRAME = "base"
@@ -77,6 +80,7 @@ __all__ = [
     "MAX_ARRAY_NDIM",
     "MAX_HEADER_BYTES",
     "MAX_HEADER_DEPTH",
+    "MAX_SAMPLES",
     "SCHEMA_VERSION",
     "WORLD_FRAME",
     "CameraFrame",
@@ -479,7 +483,7 @@ class PredictRequest(Message):
         steps: denoising steps (0: the checkpoint's default).
         seed: sampling seed (-1: none).
         samples: keyposes to sample, of which the policy returns the consensus (0: the policy node's
-            default; see ``MetaDPPolicy.predict``); at most 64.
+            default; see ``MetaDPPolicy.predict``); at most :data:`MAX_SAMPLES`.
         ee_pose: ``(7,)`` current TCP pose in the base frame.
         ee_open: current gripper openness (1 open, 0 closed).
         max_frame_age: frames older than this (s) are refused by the policy node.
@@ -505,7 +509,7 @@ class PredictRequest(Message):
         _int("steps", self.steps, lo=0, hi=1000)
         _int("seed", self.seed)
         _finite("max_frame_age", self.max_frame_age, lo=0.0)
-        _int("samples", self.samples, lo=0, hi=64)
+        _int("samples", self.samples, lo=0, hi=MAX_SAMPLES)
 
 
 @dataclasses.dataclass

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from metadp_deploy.motion.rotations import matrix_to_pose
 from metadp_deploy.observation import CameraImages, ObservationConfig, observation_inputs
-from metadp_deploy.runtime.messages import CameraFrame, PredictRequest
+from metadp_deploy.runtime.messages import MAX_SAMPLES, CameraFrame, PredictRequest
 
 logger = logging.getLogger(__name__)
 
@@ -69,7 +69,7 @@ class MetaDPPredictor:
         observation: the preprocessing (None: the policy's, from its checkpoint).
         sampler: ``"ddpm"`` or ``"ddim"`` (None: the policy's default).
         samples: keyposes sampled per request when the request leaves it to the node (its ``samples`` 0),
-            1..64; the consensus is returned.
+            1..``MAX_SAMPLES``; the consensus is returned.
     """
 
     def __init__(
@@ -80,8 +80,8 @@ class MetaDPPredictor:
         sampler: str | None = None,
         samples: int = DEFAULT_SAMPLES,
     ) -> None:
-        if type(samples) is not int or not 1 <= samples <= 64:
-            raise ValueError(f"samples: expected an integer in 1..64, got {samples!r}")
+        if type(samples) is not int or not 1 <= samples <= MAX_SAMPLES:
+            raise ValueError(f"samples: expected an integer in 1..{MAX_SAMPLES}, got {samples!r}")
         self.samples = samples
         self.policy = policy
         self.camera_names: tuple[str, ...] = tuple(policy.cfg.camera_names)
