@@ -223,11 +223,16 @@ def test_the_native_stream_keeps_sending_while_python_holds_the_gil(emulator_pro
         times, path = line(q0, np.full(6, 0.2), 2.0)
         robot.servo_trajectory(times, path)
         time.sleep(0.1)
-        pattern, text = re.compile(r"(a+)+$"), "a" * 21 + "b"
-        t0 = time.monotonic()
-        assert pattern.match(text) is None  # holds the GIL throughout
-        t1 = time.monotonic()
-        assert t1 - t0 > 0.1, "the GIL-holding call was too short to tell"
+        # each extra "a" doubles the backtracking; grow the text until one call holds the GIL long enough
+        # to tell (how long a length takes depends on the machine: 21 took 76 ms on one, 300 ms on another)
+        pattern = re.compile(r"(a+)+$")
+        for n in range(16, 30):
+            t0 = time.monotonic()
+            assert pattern.match("a" * n + "b") is None  # holds the GIL throughout
+            t1 = time.monotonic()
+            if t1 - t0 > 0.15:
+                break
+        assert t1 - t0 > 0.15, "the GIL-holding call was too short to tell"
         log = robot.servo_log.arrays()
         inside = int(np.sum((log["send"] > t0 + 0.01) & (log["send"] < t1 - 0.01)))
         periods = (t1 - t0 - 0.02) / PERIOD
