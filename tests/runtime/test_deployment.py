@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import re
 import time
 from pathlib import Path
@@ -173,3 +174,32 @@ def test_node_refuses_options_of_another_role() -> None:
     with pytest.raises(ValueError, match="--episodes"):
         node_cmd.check_role_options(args)
     node_cmd.check_role_options(parser.parse_args(["node", "policy", "--checkpoint", "c", "--device", "cpu"]))
+    node_cmd.check_role_options(parser.parse_args(["node", "policy", "--robot", "sim-panda"]))
+
+
+def test_each_robot_gets_its_packaged_checkpoint(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    from metadp_deploy.runtime import deployment
+
+    assets = tmp_path / "assets"
+    (assets / "default_checkpoint").mkdir(parents=True)
+    monkeypatch.setattr(deployment, "_assets", lambda: assets)
+    for robot in ("ur3", "sim-ur3"):
+        assert deployment.default_checkpoint(robot) == assets / "default_checkpoint"
+    # no Panda checkpoint installed: the UR3's, and a warning that it only exercises the pipeline
+    with caplog.at_level(logging.WARNING, logger="metadp_deploy.runtime.deployment"):
+        assert deployment.default_checkpoint("sim-panda") == assets / "default_checkpoint"
+    assert "no Panda checkpoint is packaged" in caplog.text
+    assert deployment.packaged_checkpoints() == [assets / "default_checkpoint"]
+    (assets / "panda_checkpoint").mkdir()
+    caplog.clear()
+    for robot in ("panda", "sim-panda"):
+        assert deployment.default_checkpoint(robot) == assets / "panda_checkpoint"
+    assert "no Panda" not in caplog.text
+    assert len(deployment.packaged_checkpoints()) == 2
+    with pytest.raises(ValueError, match="sim-ur5"):
+        deployment.default_checkpoint("sim-ur5")
+    (assets / "default_checkpoint").rmdir()
+    with pytest.raises(FileNotFoundError, match="--checkpoint"):
+        deployment.default_checkpoint("ur3")

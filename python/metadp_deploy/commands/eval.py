@@ -32,7 +32,7 @@ def _say(text: str, *, flush: bool = True) -> None:
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", choices=("sim-ur3", "sim-panda"), default="sim-ur3", help="twin robot")
     parser.add_argument(
-        "--checkpoint", type=Path, help="MetaDP checkpoint folder (default: the packaged one)"
+        "--checkpoint", type=Path, help="MetaDP checkpoint folder (default: the one packaged for --robot)"
     )
     parser.add_argument(
         "--task", action="append", help="task (repeat for several; default: the robot's default task)"

@@ -64,7 +64,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="router: also write the generated Zenoh access_control table here (to read or audit)",
     )
     role = parser.add_argument_group("role options")
-    role.add_argument("--robot", choices=("ur3", "panda", "sim-ur3", "sim-panda"), help="driver: the robot")
+    role.add_argument(
+        "--robot",
+        choices=("ur3", "panda", "sim-ur3", "sim-panda"),
+        help="driver: the robot; policy: whose packaged checkpoint to load without --checkpoint (default ur3)",
+    )
     role.add_argument("--host", help="driver: robot controller IP")
     role.add_argument(
         "--camera",
@@ -77,7 +81,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--calibration", type=Path, help="camera: hand-eye calibration file (T_world_cam per camera)"
     )
     role.add_argument("--fps", type=float, default=15.0, help="camera: frames per second (default 15)")
-    role.add_argument("--checkpoint", type=Path, help="policy: checkpoint folder (default: the packaged one)")
+    role.add_argument("--checkpoint", type=Path, help="policy: checkpoint folder (default: the one packaged for --robot)")
     role.add_argument(
         "--device",
         default="auto",
@@ -141,7 +145,7 @@ def _wait_for_signal() -> None:
 
 #: The role options, the roles that use them and their defaults: an option given to another role is refused.
 ROLE_OPTIONS: dict[str, tuple[tuple[str, ...], Any]] = {
-    "robot": (("driver",), None),
+    "robot": (("driver", "policy"), None),
     "host": (("driver",), None),
     "camera": (("camera",), []),
     "calibration": (("camera",), None),
@@ -199,7 +203,9 @@ def main(args: argparse.Namespace) -> int:
     if args.role == "policy":
         from metadp_deploy.runtime.deployment import load_policy_predictor
 
-        devices.predictor = load_policy_predictor(args.checkpoint, options.resolve_device(args.device))
+        devices.predictor = load_policy_predictor(
+            args.checkpoint, options.resolve_device(args.device), robot=args.robot or "ur3"
+        )
     elif args.role == "camera":
         from metadp_deploy.runtime.hardware import camera_specs, realsense_cameras
 

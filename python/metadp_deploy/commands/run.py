@@ -53,7 +53,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=1, help="number of episodes (default 1)")
     options.add_seed(parser, options.EVAL_SEED, "first scene seed; episode i uses seed + i")
     parser.add_argument(
-        "--checkpoint", type=Path, help="MetaDP checkpoint folder (default: the packaged one)"
+        "--checkpoint", type=Path, help="MetaDP checkpoint folder (default: the one packaged for --robot)"
     )
     parser.add_argument(
         "--policy",
@@ -428,11 +428,6 @@ def main(args: argparse.Namespace) -> int:
     else:
         from metadp_deploy.runtime.embedded import TwinRunConfig, run_twin_report
 
-        if args.robot == "sim-panda" and args.checkpoint is None and args.policy == "metadp":
-            logger.warning(
-                "the packaged default checkpoint was trained for sim-ur3 peg-insertion; on sim-panda it only "
-                "exercises the pipeline (train a Panda checkpoint with scripts/default_checkpoint/recipe.sh)"
-            )
         cfg = TwinRunConfig(
             robot=args.robot,
             task=args.task,

@@ -58,8 +58,10 @@ __all__ = [
     "build_nodes",
     "check_steps",
     "default_checkpoint",
+    "PACKAGED_CHECKPOINTS",
     "kinematics_for_robot",
     "load_policy_predictor",
+    "packaged_checkpoints",
 ]
 
 #: The node roles, in start order (the driver listens first; the others link to the nodes before them).
@@ -180,9 +182,42 @@ def build_driver_core(robot: Robot, config: DriverConfig, *, robot_lock: Any = N
     return DriverCore(robot, kinematics_for_robot(robot), config, robot_lock=robot_lock)
 
 
-def default_checkpoint() -> Path:
-    """The checkpoint shipped in the package (``metadp_deploy/assets/default_checkpoint``)."""
-    path = Path(__file__).resolve().parent.parent / "assets" / "default_checkpoint"
+#: The checkpoint packaged for each arm's default twin task: its folder under ``metadp_deploy/assets``
+#: (``ur3``: peg-insertion, ``scripts/default_checkpoint``; ``panda``: square-peg, ``scripts/panda_checkpoint``).
+PACKAGED_CHECKPOINTS: dict[str, str] = {"ur3": "default_checkpoint", "panda": "panda_checkpoint"}
+
+
+def _assets() -> Path:
+    return Path(__file__).resolve().parent.parent / "assets"
+
+
+def packaged_checkpoints() -> list[Path]:
+    """The packaged checkpoints installed in this copy of the package (any of :data:`PACKAGED_CHECKPOINTS`)."""
+    return [_assets() / name for name in PACKAGED_CHECKPOINTS.values() if (_assets() / name).is_dir()]
+
+
+def default_checkpoint(robot: str = "ur3") -> Path:
+    """The checkpoint packaged for ``robot``'s default task (``ur3``/``sim-ur3``: peg-insertion,
+    ``panda``/``sim-panda``: square-peg; see :data:`PACKAGED_CHECKPOINTS`).
+
+    While no Panda checkpoint is installed, a Panda gets the UR3's, with a warning that it only exercises the
+    pipeline.
+
+    Raises:
+        ValueError: ``robot`` is not one of the four names.
+        FileNotFoundError: the checkpoint is not installed (naming ``--checkpoint`` and ``--policy expert``).
+    """
+    arm = robot.removeprefix("sim-")
+    if arm not in PACKAGED_CHECKPOINTS:
+        raise ValueError(f"robot: expected ur3, sim-ur3, panda or sim-panda, got {robot!r}")
+    path = _assets() / PACKAGED_CHECKPOINTS[arm]
+    if arm == "panda" and not path.is_dir():
+        logger.warning(
+            "no Panda checkpoint is packaged; the UR3's (trained for sim-ur3 peg-insertion) only exercises the "
+            "pipeline on %s (train one with scripts/panda_checkpoint/recipe.sh and pass --checkpoint)",
+            robot,
+        )
+        path = _assets() / PACKAGED_CHECKPOINTS["ur3"]
     if not path.is_dir():
         raise FileNotFoundError(
             f"the default checkpoint is not installed at {path}; pass --checkpoint (or use --policy expert)"
@@ -203,12 +238,15 @@ def check_steps(steps: int, num_steps: int) -> None:
         )
 
 
-def load_policy_predictor(checkpoint: Path | None, device: str, steps: int = 0) -> Predictor:
-    """The MetaDP predictor of ``checkpoint`` (None: the packaged default), with ``steps`` checked."""
+def load_policy_predictor(
+    checkpoint: Path | None, device: str, steps: int = 0, *, robot: str = "ur3"
+) -> Predictor:
+    """The MetaDP predictor of ``checkpoint`` (None: the one packaged for ``robot``, see
+    :func:`default_checkpoint`), with ``steps`` checked."""
     from metadp_deploy.policy.api import MetaDPPolicy
     from metadp_deploy.runtime.predictor import MetaDPPredictor
 
-    policy = MetaDPPolicy.from_checkpoint(checkpoint or default_checkpoint(), device=device)
+    policy = MetaDPPolicy.from_checkpoint(checkpoint or default_checkpoint(robot), device=device)
     check_steps(steps, int(policy.cfg.diffusion.num_steps))
     return MetaDPPredictor(policy)
 

@@ -465,14 +465,10 @@ def checkpoint_data_source(checkpoint: Path) -> str:
     """Where a checkpoint's training data came from: ``config.json``'s ``data_source`` (``"twin"``,
     ``"real"``, ``"synthetic"``), ``"twin"`` for the packaged default and ``"unknown"`` when not recorded."""
     from metadp_deploy.policy.checkpoint import resolve_checkpoint
-    from metadp_deploy.runtime.deployment import default_checkpoint
+    from metadp_deploy.runtime.deployment import packaged_checkpoints
 
     folder = resolve_checkpoint(checkpoint)
-    try:
-        default = default_checkpoint().resolve()
-    except FileNotFoundError:
-        default = None
-    if default is not None and folder.resolve() == default:
+    if folder.resolve() in {p.resolve() for p in packaged_checkpoints()}:
         return "twin"
     try:
         cfg = json.loads((folder / "config.json").read_text(encoding="utf-8"))
@@ -482,7 +478,7 @@ def checkpoint_data_source(checkpoint: Path) -> str:
     return source if isinstance(source, str) else "unknown"
 
 
-def check_checkpoint_origin(checkpoint: Path | None, *, accept_twin: bool) -> None:
+def check_checkpoint_origin(checkpoint: Path | None, *, accept_twin: bool, robot: str = "ur3") -> None:
     """On a real arm: refuse a checkpoint trained on the twin (or whose origin is not recorded) unless
     ``accept_twin`` (``policy.accept_twin_checkpoint`` in the deployment file).
 
@@ -491,7 +487,7 @@ def check_checkpoint_origin(checkpoint: Path | None, *, accept_twin: bool) -> No
     """
     from metadp_deploy.runtime.deployment import default_checkpoint
 
-    path = checkpoint if checkpoint is not None else default_checkpoint()
+    path = checkpoint if checkpoint is not None else default_checkpoint(robot)
     source = checkpoint_data_source(path)
     if source == "real" or accept_twin:
         return

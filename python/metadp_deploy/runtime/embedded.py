@@ -252,10 +252,10 @@ def _load_predictor(cfg: TwinRunConfig, env: Any, lock: Any) -> Predictor:
                 "--denoise-steps: the scripted expert has no denoising steps (use it with --policy metadp)"
             )
         return ExpertPredictor(env.task, names, lock)
-    pred = load_policy_predictor(cfg.checkpoint, cfg.device, cfg.episode.steps)
+    pred = load_policy_predictor(cfg.checkpoint, cfg.device, cfg.episode.steps, robot=cfg.robot)
     missing = [n for n in pred.camera_names if n not in names]
     if missing:
-        ckpt = cfg.checkpoint if cfg.checkpoint is not None else default_checkpoint()
+        ckpt = cfg.checkpoint if cfg.checkpoint is not None else default_checkpoint(cfg.robot)
         raise ValueError(f"checkpoint {ckpt}: it needs camera(s) {missing}, the twin rig has {list(names)}")
     return pred
 

@@ -141,7 +141,7 @@ class HardwareRunConfig:
     Attributes:
         robot: the robot and its driver settings.
         cameras: the RealSense cameras.
-        checkpoint: MetaDP checkpoint folder (None: the packaged default).
+        checkpoint: MetaDP checkpoint folder (None: the one packaged for the robot).
         device: torch device of the policy.
         controller: the episode loop.
         deployment: the nodes' settings (driver safety, camera rate).
@@ -228,8 +228,10 @@ def run_hardware(
     from metadp_deploy.runtime.deployment_file import check_checkpoint_origin
 
     load_meta_labels().schedule(cfg.controller.task)  # an unknown task fails before anything connects
-    check_checkpoint_origin(cfg.checkpoint, accept_twin=cfg.accept_twin_checkpoint)
-    predictor = load_policy_predictor(cfg.checkpoint, cfg.device, cfg.controller.episode.steps)
+    check_checkpoint_origin(cfg.checkpoint, accept_twin=cfg.accept_twin_checkpoint, robot=cfg.robot.kind)
+    predictor = load_policy_predictor(
+        cfg.checkpoint, cfg.device, cfg.controller.episode.steps, robot=cfg.robot.kind
+    )
     sources = realsense_cameras(cfg.cameras)
     try:
         robot = connect_robot(cfg.robot)
