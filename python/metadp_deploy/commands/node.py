@@ -67,7 +67,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     role.add_argument(
         "--robot",
         choices=("ur3", "panda", "sim-ur3", "sim-panda"),
-        help="driver: the robot; policy: whose packaged checkpoint to load without --checkpoint (default ur3)",
+        help="driver: the robot; policy: whose packaged checkpoint to load without --checkpoint "
+        "(default ur3)",
     )
     role.add_argument("--host", help="driver: robot controller IP")
     role.add_argument(
@@ -81,7 +82,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--calibration", type=Path, help="camera: hand-eye calibration file (T_world_cam per camera)"
     )
     role.add_argument("--fps", type=float, default=15.0, help="camera: frames per second (default 15)")
-    role.add_argument("--checkpoint", type=Path, help="policy: checkpoint folder (default: the one packaged for --robot)")
+    role.add_argument(
+        "--checkpoint", type=Path, help="policy: checkpoint folder (default: the one packaged for --robot)"
+    )
     role.add_argument(
         "--device",
         default="auto",

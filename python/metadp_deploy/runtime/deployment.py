@@ -50,6 +50,7 @@ from metadp_deploy.runtime.session import SessionConfig, free_port, open_session
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "PACKAGED_CHECKPOINTS",
     "ROLES",
     "DeployedNodes",
     "DeploymentConfig",
@@ -58,7 +59,6 @@ __all__ = [
     "build_nodes",
     "check_steps",
     "default_checkpoint",
-    "PACKAGED_CHECKPOINTS",
     "kinematics_for_robot",
     "load_policy_predictor",
     "packaged_checkpoints",
@@ -183,7 +183,8 @@ def build_driver_core(robot: Robot, config: DriverConfig, *, robot_lock: Any = N
 
 
 #: The checkpoint packaged for each arm's default twin task: its folder under ``metadp_deploy/assets``
-#: (``ur3``: peg-insertion, ``scripts/default_checkpoint``; ``panda``: square-peg, ``scripts/panda_checkpoint``).
+#: (``ur3``: peg-insertion, ``scripts/default_checkpoint``; ``panda``: square-peg,
+#: ``scripts/panda_checkpoint``).
 PACKAGED_CHECKPOINTS: dict[str, str] = {"ur3": "default_checkpoint", "panda": "panda_checkpoint"}
 
 
@@ -192,7 +193,7 @@ def _assets() -> Path:
 
 
 def packaged_checkpoints() -> list[Path]:
-    """The packaged checkpoints installed in this copy of the package (any of :data:`PACKAGED_CHECKPOINTS`)."""
+    """The packaged checkpoints installed in this copy of the package (of :data:`PACKAGED_CHECKPOINTS`)."""
     return [_assets() / name for name in PACKAGED_CHECKPOINTS.values() if (_assets() / name).is_dir()]
 
 
@@ -213,8 +214,8 @@ def default_checkpoint(robot: str = "ur3") -> Path:
     path = _assets() / PACKAGED_CHECKPOINTS[arm]
     if arm == "panda" and not path.is_dir():
         logger.warning(
-            "no Panda checkpoint is packaged; the UR3's (trained for sim-ur3 peg-insertion) only exercises the "
-            "pipeline on %s (train one with scripts/panda_checkpoint/recipe.sh and pass --checkpoint)",
+            "no Panda checkpoint is packaged; the UR3's (trained for sim-ur3 peg-insertion) only exercises "
+            "the pipeline on %s (train one with scripts/panda_checkpoint/recipe.sh and pass --checkpoint)",
             robot,
         )
         path = _assets() / PACKAGED_CHECKPOINTS["ur3"]
