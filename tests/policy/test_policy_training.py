@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -87,6 +88,50 @@ def test_resume_applies_the_run_configs_learning_rate(
     assert "learning rate 0.0003 → 0.0001" in caplog.text
     resumed.fit()
     assert resumed.step == 4
+
+
+def _packaged(run_dir: Path, dest: Path) -> Path:
+    """A run's latest checkpoint without its optimizer state, as ``scripts/default_checkpoint/package.py``
+    ships it."""
+    from metadp_deploy.policy.checkpoint import latest_checkpoint
+
+    src = latest_checkpoint(run_dir)
+    assert src is not None
+    shutil.copytree(src, dest, ignore=shutil.ignore_patterns("trainer_state.pt"))
+    return dest
+
+
+def test_init_from_a_packaged_checkpoint_continues_its_weights_and_step(
+    tmp_path: Path, tiny_run: RunConfig
+) -> None:
+    from metadp_deploy.policy.checkpoint import CheckpointError, load_checkpoint
+
+    ds = SyntheticKeyposeDataset(3, image_size=(32, 32))
+    run = _run(tiny_run, steps=3, ckpt_every=3, ema_decay=0.9)
+    Trainer(run, ds, tmp_path / "first", collate=collate, progress=False).fit()
+    pkg = load_checkpoint(_packaged(tmp_path / "first", tmp_path / "pkg"))
+    more = dataclasses.replace(run, train=dataclasses.replace(run.train, steps=5, lr=1e-4, ckpt_every=5))
+    warm = Trainer(more, ds, tmp_path / "second", collate=collate, progress=False, init_from=pkg)
+    # the packaged (EMA) weights, the EMA started from them, a fresh optimizer, the step count continued
+    assert warm.step == 3
+    assert all(torch.equal(v, pkg.weights[k]) for k, v in warm.model.state_dict().items())
+    assert warm.ema is not None and all(torch.equal(v, pkg.weights[k]) for k, v in warm.ema.items())
+    assert warm.optimizer.state_dict()["state"] == {}
+    assert set(warm.snapshots) == set(pkg.meta_snapshots)
+    warm.fit()
+    assert warm.step == 5
+    assert load_checkpoint(tmp_path / "second" / "checkpoints" / "step-0000005").step == 5
+    assert any(not torch.equal(v, pkg.weights[k]) for k, v in warm.model.state_dict().items())
+    # what cannot be continued is refused, naming why
+    wider = dataclasses.replace(more, model=dataclasses.replace(more.model, width=more.model.width * 2))
+    with pytest.raises(CheckpointError, match=r"differs from the run's in \['width'\]"):
+        Trainer(wider, ds, tmp_path / "x", collate=collate, progress=False, init_from=pkg)
+    with pytest.raises(CheckpointError, match=r"at step 3.*must be larger"):
+        Trainer(run, ds, tmp_path / "y", collate=collate, progress=False, init_from=pkg)
+    with pytest.raises(ValueError, match="one of the two"):
+        Trainer(more, ds, tmp_path / "second", collate=collate, progress=False, resume=True, init_from=pkg)
+    with pytest.raises(ValueError, match="already holds a checkpoint"):
+        Trainer(more, ds, tmp_path / "second", collate=collate, progress=False, init_from=pkg)
 
 
 def test_staged_schedule_trains_task_subsets_and_snapshots_meta(
@@ -194,6 +239,12 @@ def test_train_and_viz_meta_commands_end_to_end(tmp_path: Path, capsys: pytest.C
     assert set(viz["meta_share"]) == set(viz["labels"]) and viz["label_gap"] >= 0
     assert cli.main(["viz-meta", str(out), "--out", str(png)]) == 2  # exists: --force to overwrite
     assert cli.main(["viz-meta", str(out), "--out", str(png), "--force", "--method", "tsne"]) == 0
+    # a new run from the packaged weights of the first: the step count goes on from 4
+    pkg = _packaged(out, tmp_path / "pkg")
+    warm = [*base[:4], str(tmp_path / "warm"), *base[5:], "--init-from", str(pkg)]
+    assert cli.main([*warm, "--train-steps", "6"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["step"] == 6
+    assert cli.main([*warm, "--train-steps", "8", "--resume"]) == 2  # one of the two
     # bad input ends the command with an error, not a traceback
     assert cli.main(["train", "--data", "synthetic:x", "--out", str(tmp_path / "x"), "--preset", "tiny"]) == 1
     assert cli.main(["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "y")]) == 1

@@ -55,6 +55,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--batch-size", type=int, help="per-process batch size (overrides train.batch_size)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR's latest checkpoint")
+    parser.add_argument(
+        "--init-from",
+        type=Path,
+        metavar="CHECKPOINT",
+        help="start a new run from this checkpoint's weights (a packaged one, without optimizer state): "
+        "its model config, a fresh optimizer, the step count continuing from the checkpoint's (so "
+        "--train-steps is the total); not with --resume",
+    )
     add_device(parser)
     parser.add_argument(
         "--auto-workspace",
@@ -101,9 +109,10 @@ def _store_datasets(args: argparse.Namespace, run: Any) -> tuple[Any, Any, Any, 
     full = KeyposeDataset(args.data, dataclasses.replace(base, augment=False))
     changes: dict[str, Any] = {}
     vocab = [lab for lab in load_meta_labels().vocabulary if lab not in model.meta_labels]
-    if vocab and not args.resume:
+    keep_model = args.resume or args.init_from is not None  # the checkpoint's labels and workspace
+    if vocab and not keep_model:
         changes["meta_labels"] = (*model.meta_labels, *vocab)
-    if run.train.workspace_from_data and not args.resume:
+    if run.train.workspace_from_data and not keep_model:
         changes.update(workspace_min=tuple(full.bounds.lo), workspace_max=tuple(full.bounds.hi))
     if changes:
         logger.info("model config from the data: %s", changes)
@@ -167,6 +176,15 @@ def main(args: argparse.Namespace) -> int:
         ckpt = load_checkpoint(found)
         run = dataclasses.replace(run, model=ckpt.model_cfg)  # the model is the checkpoint's
         logger.info("resuming %s (step %d)", found, ckpt.step)
+    init_from = None
+    if args.init_from is not None:
+        from metadp_deploy.policy.checkpoint import load_checkpoint, resolve_checkpoint
+
+        if args.resume:
+            raise UsageError("--init-from: a resumed run continues its own checkpoint; pass one of the two")
+        init_from = load_checkpoint(resolve_checkpoint(args.init_from))
+        run = dataclasses.replace(run, model=init_from.model_cfg)  # the model is the checkpoint's
+        logger.info("starting from %s (step %d)", init_from.path, init_from.step)
     if args.data.startswith("synthetic:"):
         if args.data_source is not None:
             raise UsageError(f"--data-source: synthetic data ({args.data}) are neither twin nor real")
@@ -182,7 +200,7 @@ def main(args: argparse.Namespace) -> int:
             if args.val_data
             else None
         )
-        if args.auto_workspace and not args.resume:
+        if args.auto_workspace and not args.resume and args.init_from is None:
             lo, hi = _workspace_from(dataset)
             logger.info("workspace bounds from the data: min %s, max %s", lo, hi)
             run = dataclasses.replace(
@@ -205,6 +223,7 @@ def main(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         observation=getattr(dataset, "observation", None),  # an episode store's preprocessing
         data_source=data_source,
+        init_from=init_from,
     )
     try:
         metrics = trainer.fit()

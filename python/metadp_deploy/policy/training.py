@@ -39,9 +39,11 @@ from metadp_deploy.fileio import atomic_write_text
 from metadp_deploy.observation import ObservationConfig
 from metadp_deploy.policy.batch import PreparedBatch, prepare_batch
 from metadp_deploy.policy.checkpoint import (
+    Checkpoint,
     CheckpointError,
     latest_checkpoint,
     load_checkpoint,
+    load_model_state,
     save_checkpoint,
 )
 from metadp_deploy.policy.config import RunConfig
@@ -259,6 +261,11 @@ class Trainer:
         data_source: where the data came from (``"twin"``, ``"real"``, ``"synthetic"``, ``"unknown"``),
             stored as ``data_source`` in every checkpoint's ``config.json``; a real-robot run refuses a
             checkpoint not trained on ``"real"`` data unless its deployment file accepts it.
+        init_from: start a new run from this checkpoint's weights (a packaged one has no optimizer state):
+            its model config must equal ``run.model`` (after the data's camera order and image size), the
+            EMA starts from the same weights, the optimizer starts fresh and the step count continues from
+            the checkpoint's, so that ``train.steps`` stays the total of the chain. The data order restarts
+            at epoch 0. Not with ``resume``.
     """
 
     def __init__(
@@ -274,8 +281,11 @@ class Trainer:
         progress: bool = True,
         observation: ObservationConfig | None = None,
         data_source: str = "unknown",
+        init_from: Checkpoint | None = None,
     ) -> None:
         self.rank, self.world, local = _dist_info()
+        if resume and init_from is not None:
+            raise ValueError("init_from: a resumed run continues its own checkpoint; pass one of the two")
         if data_source not in ("twin", "real", "synthetic", "unknown"):
             raise ValueError(f"data_source: expected twin, real, synthetic or unknown, got {data_source!r}")
         #: where the training data came from, stored in every checkpoint (a real arm refuses twin data)
@@ -323,7 +333,10 @@ class Trainer:
                 raise CheckpointError(
                     f"{self.out}: already holds a checkpoint; pass --resume or another --out"
                 )
-            self._snapshot("init")
+            if init_from is not None:
+                self._init_from(init_from)
+            else:
+                self._snapshot("init")
         torch.manual_seed(tc.seed + 7919 * self.rank + self.step)
         if resume:
             _set_rng_state(self._resume_rng)
@@ -521,6 +534,33 @@ class Trainer:
         self.snapshots = dict(ckpt.meta_snapshots)
         self._resume_rng = state["rng"]
         logger.info("resumed from %s at step %d", folder, self.step)
+
+    def _init_from(self, ckpt: Checkpoint) -> None:
+        """Warm start from ``ckpt``'s (inference) weights: see ``init_from`` in the class docstring."""
+        where = f"--init-from {ckpt.path}"
+        if ckpt.model_cfg != self.run.model:
+            a, b = to_dict(ckpt.model_cfg), to_dict(self.run.model)
+            diff = sorted(k for k in a if a[k] != b.get(k))
+            raise CheckpointError(f"{where}: the model config differs from the run's in {diff}")
+        if self.observation is not None and ckpt.observation != self.observation:
+            raise CheckpointError(
+                f"{where}: trained with preprocessing {ckpt.observation.to_dict()}, the data give "
+                f"{self.observation.to_dict()}"
+            )
+        load_model_state(self.model, ckpt.weights, where)
+        if self.ema is not None:
+            self.ema = {n: p.detach().clone() for n, p in self.model.named_parameters() if p.requires_grad}
+        self.step = ckpt.step
+        if self.step >= self.run.train.steps:
+            raise CheckpointError(
+                f"{where}: the checkpoint is at step {self.step}; train.steps (--train-steps) "
+                f"{self.run.train.steps} is the total of the chain, so it must be larger"
+            )
+        self.bank.cache.update(ckpt.instructions)
+        self.snapshots = dict(ckpt.meta_snapshots) or self.snapshots
+        if not self.snapshots:
+            self._snapshot("init")
+        logger.info("initialised from %s at step %d (weights only: a fresh optimizer)", ckpt.path, self.step)
 
     # ---- the loop ---------------------------------------------------------------------------------
 
