@@ -131,6 +131,12 @@ def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict[str,
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
+def _differing_fields(a: Any, b: Any) -> list[str]:
+    """The top-level fields in which two configs (dataclasses) differ, sorted."""
+    da, db = to_dict(a), to_dict(b)
+    return sorted(k for k in da if da[k] != db.get(k))
+
+
 def _rng_state() -> dict[str, Any]:
     np_state: tuple[Any, ...] = np.random.get_state(legacy=True)  # type: ignore[assignment] # noqa: NPY002 (the legacy global RNG is what datasets may use)
     state: dict[str, Any] = {
@@ -502,8 +508,7 @@ class Trainer:
             raise CheckpointError(f"--resume: {self.out} has no checkpoint to resume from")
         ckpt = load_checkpoint(folder)
         if ckpt.model_cfg != self.run.model:
-            a, b = to_dict(ckpt.model_cfg), to_dict(self.run.model)
-            diff = sorted(k for k in a if a[k] != b.get(k))
+            diff = _differing_fields(ckpt.model_cfg, self.run.model)
             raise CheckpointError(f"--resume: the model config differs from the checkpoint's in {diff}")
         state = ckpt.trainer_state()
         if int(state.get("world", 1)) != self.world:
@@ -539,8 +544,7 @@ class Trainer:
         """Warm start from ``ckpt``'s (inference) weights: see ``init_from`` in the class docstring."""
         where = f"--init-from {ckpt.path}"
         if ckpt.model_cfg != self.run.model:
-            a, b = to_dict(ckpt.model_cfg), to_dict(self.run.model)
-            diff = sorted(k for k in a if a[k] != b.get(k))
+            diff = _differing_fields(ckpt.model_cfg, self.run.model)
             raise CheckpointError(f"{where}: the model config differs from the run's in {diff}")
         if self.observation is not None and ckpt.observation != self.observation:
             raise CheckpointError(
