@@ -226,3 +226,37 @@ def test_all_nan_point_map_is_an_error(tiny_cfg: ModelConfig, batch: PreparedBat
     pcd[1] = float("nan")
     with pytest.raises(ValueError, match=r"item\(s\) \[1\]"):
         model.encode(batch.rgb, pcd, batch.lang, batch.lang_mask, batch.ee_pos)
+
+
+def test_token_crop_masks_the_tokens_outside_the_workspace_like_invalid_depth(
+    tiny_cfg: ModelConfig, batch: PreparedBatch
+) -> None:
+    """``token_crop``: a token whose position lies outside ``[-c, c]³`` is masked exactly as a NaN token is;
+    a batch item with no token inside keeps all of its valid tokens (no empty scene)."""
+    crop = 1.25
+    pcd = batch.pcd.clone()
+    pcd[:, 0, :, :8, :8] = 3.0  # the top-left 2x2 tokens of camera 0 (stride 4) lie outside the crop
+    pcd[2] = 5.0  # item 2: every token outside
+    torch.manual_seed(0)
+    cropped = MetaDPModel(dataclasses.replace(tiny_cfg, token_crop=crop)).eval()
+    torch.manual_seed(0)
+    plain = MetaDPModel(tiny_cfg).eval()
+    with torch.no_grad():
+        ctx = cropped.encode(batch.rgb, pcd, batch.lang, batch.lang_mask, batch.ee_pos)
+        assert ctx.mask is not None
+        inside = (ctx.pos.abs() <= crop).all(dim=-1)
+        for i in (0, 1, 3):
+            assert torch.equal(ctx.mask[i], inside[i])
+            assert not bool(ctx.mask[i, 0].any())
+        assert bool(ctx.mask[2].all())  # nothing inside: every valid token kept
+        ref = plain.encode(batch.rgb, pcd, batch.lang, batch.lang_mask, batch.ee_pos)
+        assert ref.mask is None  # without the crop every token of this map is valid
+        film = cropped.control(torch.tensor([3, 3, 3, 3]), batch.meta)
+        out = cropped.head(ctx, batch.x0, film, naive=True)
+    assert bool(torch.isfinite(out).all())
+
+
+def test_token_crop_must_be_positive(tiny_cfg: ModelConfig) -> None:
+    for bad in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="token_crop"):
+            dataclasses.replace(tiny_cfg, token_crop=bad)

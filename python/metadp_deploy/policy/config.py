@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import os
 import tomllib
 from collections.abc import Mapping
@@ -164,6 +165,11 @@ class ModelConfig:
         cross_layers / self_layers / branch_layers: denoising head layers (FiLM-controlled).
         fps_factor: FPS keeps ``max(N // fps_factor, 1)`` scene tokens for self-attention.
         fps_space: FPS on the token features (3D Diffuser Actor) or on their xyz.
+        token_crop: keep only the scene tokens whose workspace-normalised position lies in
+            ``[-token_crop, token_crop]³`` (the workspace cube is ``[-1, 1]³``; e.g. 1.25 adds a quarter of
+            the workspace on each side): the others are masked out of every attention layer and of the FPS,
+            as invalid depth is. The image still goes through the backbone whole. None: every valid token
+            (3D Diffuser Actor). A batch item with no token inside keeps all its valid tokens.
         use_meta: the meta vector m drives FiLM with t (off: ablation "w/o meta vector", t alone).
         use_ee_token: the current-EE token (off: ablation "w/o current endpos": no current-pose input at all).
         film_ffn: FiLM also modulates the FFN input of each head layer (as 3D Diffuser Actor's AdaLN does).
@@ -188,6 +194,7 @@ class ModelConfig:
     branch_layers: int = 2
     fps_factor: int = 5
     fps_space: Literal["feature", "xyz"] = "feature"
+    token_crop: float | None = None
     use_meta: bool = True
     use_ee_token: bool = True
     film_ffn: bool = True
@@ -215,6 +222,8 @@ class ModelConfig:
             raise ValueError("ee_layers: the current-EE token needs at least one cross-attention layer")
         if self.fps_factor < 1:
             raise ValueError(f"fps_factor: expected >= 1, got {self.fps_factor}")
+        if self.token_crop is not None and not (math.isfinite(self.token_crop) and self.token_crop > 0):
+            raise ValueError(f"token_crop: expected a finite number > 0 (or none), got {self.token_crop}")
         if not 0.0 <= self.lang_dropout < 1.0:
             raise ValueError(f"lang_dropout: expected in [0, 1), got {self.lang_dropout}")
         if not self.meta_labels or len(set(self.meta_labels)) != len(self.meta_labels):

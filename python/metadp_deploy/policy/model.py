@@ -266,6 +266,9 @@ class MetaDPModel(nn.Module):
         if bool((n_valid == 0).any()):
             bad = torch.nonzero(n_valid == 0).flatten().tolist()
             raise ValueError(f"pcd: batch item(s) {bad} have no valid point (all NaN) in any scene token")
+        if self.cfg.token_crop is not None:
+            inside = valid & (pos.abs() <= self.cfg.token_crop).all(dim=-1)
+            valid = torch.where(inside.any(dim=1, keepdim=True), inside, valid)
         mask = None if bool(valid.all()) else valid
         if lang_mask is not None and bool(lang_mask.all()):
             lang_mask = None
