@@ -131,4 +131,13 @@ def test_a_release_off_the_axis_is_judged_where_it_went_not_after_later_keyposes
     d = diagnose_insertion([held, held, let_go, knocked, knocked], False, noun="peg")
     assert d.cause == "off the axis" and d.phase == "release"
     assert d.measures["dx_mm"] == 7.0 and "keypose 2" in d.detail
-    assert diagnose_insertion([held, knocked], False).cause == "dropped"  # let go far from the target
+    # let go above the hole 6 mm off the axis, then thrown off through the table by the next measurement
+    thrown = diagnose_insertion([held, knocked], False, noun="peg")
+    assert (thrown.cause, thrown.phase, thrown.at) == ("off the axis", "release", 1)
+    assert thrown.measures["axis_offset_mm"] == 6.0 and "below the table" in thrown.detail
+    aligned = {**held, "axis_offset_mm": 1.0}
+    lost = diagnose_insertion([aligned, knocked], False)
+    assert (lost.cause, lost.phase) == ("dropped", "release")
+    away = {**held, "axis_offset_mm": 200.0}  # let go far from the target
+    far_off = diagnose_insertion([away, knocked], False)
+    assert (far_off.cause, far_off.phase) == ("dropped", "raise")

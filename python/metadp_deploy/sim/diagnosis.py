@@ -11,13 +11,16 @@ names the first thing that went wrong:
   pushed it away).
 - ``tilted in hand`` (raise): held, but tilted more than 10° from the gripper's axis.
 - ``slipped in hand`` (raise): held, but more than 8 mm off the grasp centre (object axis to the TCP).
-- ``dropped`` (raise): it was held, is no longer, and lies away from the target.
+- ``dropped`` (raise): it was held, is no longer, and lies away from the target (let go away from it).
 - ``off the axis`` (release): resting on or above the target's entry, its axis farther than the clearance.
 - ``jammed on insertion`` (release): partly inserted, below the entry and above the seat, near the axis.
 
   Both are judged first right after the object was let go (the first keypose at which it is no longer held,
   within 30 mm of the axis), since later keyposes may knock it away; their ``measures`` are then that
-  measurement (where the release went), otherwise the last one.
+  measurement (where the release went), otherwise the last one. An object let go within 30 mm of the axis
+  but more than 30 mm away right after (the release's descent hit the rim and the twin threw it off, at times
+  through the table) is judged where it was let go: ``off the axis`` when that was farther than the
+  clearance, else ``dropped`` (release); ``measures`` are then the last held measurement.
 - ``not released`` (release): still held at the end.
 - ``ran out of keyposes``: none of the above; the object sits near its start or the target, unfinished.
 
@@ -189,6 +192,29 @@ def diagnose_insertion(
     if released is not None and not last["held"] > 0:
         # judge the placement right after the first release: later keyposes may knock the object away
         k, m = released
+        before = trace[k - 1]
+        if not m["axis_offset_mm"] < 30.0 and before["axis_offset_mm"] < 30.0:
+            # let go above the target, then gone by the next measurement: the release's descent hit the
+            # entry's rim and the twin threw the object off (or through the table); judge where it was let go
+            gone = f"then ended {m['axis_offset_mm']:.0f} mm away" + (
+                ", below the table (the twin's contact gave way)" if m["bottom_mm"] < -20.0 else ""
+            )
+            if before["axis_offset_mm"] > before["clearance_mm"]:
+                return Diagnosis(
+                    "off the axis",
+                    "release",
+                    f"released at keypose {k} from {before['axis_offset_mm']:.1f} mm off the axis (clearance "
+                    f"{before['clearance_mm']:.1f} mm), {gone}",
+                    dict(before),
+                    at=k,
+                )
+            return Diagnosis(
+                "dropped",
+                "release",
+                f"released at keypose {k} on the axis ({before['axis_offset_mm']:.1f} mm), {gone}",
+                dict(before),
+                at=k,
+            )
         if m["axis_offset_mm"] < 30.0 and m["axis_offset_mm"] > m["clearance_mm"]:
             if m["bottom_mm"] >= m["entry_mm"] - 2.0:
                 return Diagnosis(
