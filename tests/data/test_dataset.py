@@ -175,3 +175,29 @@ def test_refusals(tmp_path: Path, episode_factory) -> None:
         KeyposeDataset(s2, DatasetConfig(image_size=128))
     with pytest.raises(StoreError, match="no usable episodes"):
         KeyposeDataset(s, DatasetConfig(image_size=128, tasks=("open_drawer",)))
+
+
+def test_perturbed_stages_are_left_out_unless_kept(tmp_path: Path, episode_factory) -> None:
+    """An episode whose metadata names ``perturbed_labels`` (a jittered expert's approach and grasp) gives
+    only its other stages by default, in order and with their own targets; ``perturbed = "keep"``: all."""
+    s = EpisodeStore(tmp_path / "s", create=True)
+    s.write(episode_factory("plain", seed=1))
+    jittered = episode_factory("jittered", seed=2)
+    meta = {**jittered.metadata, "perturbed_labels": ["pre-grasp", "grasp"]}
+    s.write(dataclasses.replace(jittered, metadata=meta))
+    keep = KeyposeDataset(s, DatasetConfig(image_size=128, perturbed="keep"))
+    skip = KeyposeDataset(s, DatasetConfig(image_size=128))
+    assert len(keep) == 10 and len(skip) == 8
+    e = skip.episode_names.index("jittered")
+    stages = [skip.locate(i) for i in skip.episode_samples(e)]
+    assert stages == [("jittered", 2), ("jittered", 3), ("jittered", 4)]
+    assert [skip[i]["meta_label"] for i in skip.episode_samples(e)] == ["raise", "pre-release", "release"]
+    k = keep.episode_names.index("jittered")
+    same = keep[keep.episode_samples(k)[2]]
+    torch.testing.assert_close(skip[skip.episode_samples(e)[0]]["target_pose"], same["target_pose"])
+    bad = dataclasses.replace(jittered, name="bad", metadata={"perturbed_labels": "grasp"})
+    s.write(bad)
+    with pytest.raises(StoreError, match=r"episode 'bad': field 'metadata.perturbed_labels'"):
+        KeyposeDataset(s, DatasetConfig(image_size=128))
+    with pytest.raises(ValueError, match="perturbed"):
+        DatasetConfig(perturbed="drop")  # type: ignore[arg-type]

@@ -128,6 +128,33 @@ def test_grasp_jitter_offsets_the_grasp_and_the_expert_corrects_it() -> None:
         task.grasp_offset()
 
 
+def test_jittered_demonstrations_name_their_perturbed_stages_and_training_leaves_them_out(
+    tmp_path: Path,
+) -> None:
+    """A jittered expert's episode records its offset and, as ``perturbed_labels``, the approach and the
+    grasp, whose targets show the offset; the dataset samples only the stages that correct for it."""
+    pytest.importorskip("torch")
+    from metadp_deploy.data import EpisodeStore
+    from metadp_deploy.data.dataset import DatasetConfig, KeyposeDataset
+
+    out = tmp_path / "peg"
+    for seed, jitter in ((0, 0.0), (1, 0.008)):
+        cfg = DemoConfig(task="peg-insertion", out=out, episodes=1, seed=seed, grasp_jitter=jitter)
+        assert generate_demos(cfg, progress=False).written == 1
+    store = EpisodeStore(out)
+    centred = store.read(episode_name("peg-insertion", 0, 0)).metadata
+    jittered = store.read(episode_name("peg-insertion", 1, 0)).metadata
+    assert "perturbed_labels" not in centred and "grasp_offset_m" not in centred
+    assert jittered["perturbed_labels"] == ["pre-grasp", "grasp"]
+    assert 0 < np.linalg.norm(jittered["grasp_offset_m"]) <= 0.008
+    ds = KeyposeDataset(out)
+    labels = [(ds.locate(i)[0][-10:], ds[i]["meta_label"]) for i in range(len(ds))]
+    assert len(ds) == 5 + 3 and labels[5:] == [
+        ("-s1-000000", "raise"), ("-s1-000000", "pre-release"), ("-s1-000000", "release")
+    ]  # fmt: skip
+    assert len(KeyposeDataset(out, DatasetConfig(perturbed="keep"))) == 10
+
+
 def test_grasp_jitter_is_validated(tmp_path: Path) -> None:
     from metadp_deploy import cli
 

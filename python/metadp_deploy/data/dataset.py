@@ -70,6 +70,10 @@ class DatasetConfig:
         bounds_margin: metres added around the keypose positions for :attr:`KeyposeDataset.bounds`.
         min_depth: nearest valid depth, metres.
         max_depth: farthest valid depth, metres.
+        perturbed: ``"skip"``: leave out the stages an episode's metadata lists in ``perturbed_labels``, the
+            stages whose target its expert moved off on purpose (``sim-demos --grasp-jitter`` names
+            ``pre-grasp`` and ``grasp``: their targets show the off-centre grasp, not the task). The later
+            stages, which correct for the perturbation, are kept. ``"keep"``: train on every stage.
     """
 
     cameras: tuple[str, ...] = ()
@@ -83,8 +87,11 @@ class DatasetConfig:
     bounds_margin: float = 0.04
     min_depth: float = 0.0
     max_depth: float = 10.0
+    perturbed: Literal["skip", "keep"] = "skip"
 
     def __post_init__(self) -> None:
+        if self.perturbed not in ("skip", "keep"):
+            raise ValueError(f"perturbed: expected 'skip' or 'keep', got {self.perturbed!r}")
         if self.image_size not in (128, 256):
             raise ValueError(f"image_size: expected 128 or 256, got {self.image_size}")
         if self.fit not in ("crop", "resize"):
@@ -116,6 +123,7 @@ class _EpisodeIndex:
     poses: NDArray[np.float32]  # (K, 7) keyframe poses, unit quaternion with qw >= 0
     opens: NDArray[np.float32]  # (K,)
     labels: tuple[str, ...]  # (K - 1,)
+    stages: tuple[int, ...]  # the stages n sampled (all but the skipped perturbed ones), increasing
     image_index: NDArray[np.int64]  # (K - 1,) index into the image arrays of each stage's start keyframe
 
 
@@ -126,6 +134,18 @@ def _canonical_pose(pose: NDArray[np.float64]) -> NDArray[np.float32]:
     flip = q[..., 3] < 0
     q[flip] *= -1.0
     return out.astype(np.float32)
+
+
+def _perturbed_labels(metadata: Mapping[str, Any], store: object, name: str) -> frozenset[str]:
+    """The ``perturbed_labels`` an episode's metadata names (none when absent)."""
+    value = metadata.get("perturbed_labels", ())
+    listed = isinstance(value, Sequence) and not isinstance(value, str)
+    if not listed or not all(isinstance(v, str) for v in value):
+        raise StoreError(
+            f"{store}: episode {name!r}: field 'metadata.perturbed_labels': expected a list of labels, "
+            f"got {value!r}"
+        )
+    return frozenset(value)
 
 
 class KeyposeDataset(Dataset[dict[str, Any]]):
@@ -192,6 +212,10 @@ class KeyposeDataset(Dataset[dict[str, Any]]):
                         f"{self._store}: episode {name!r}: field 'labels[{i}]': unknown label {label!r}; "
                         f"known labels: {list(meta.vocabulary)}"
                     )
+            stages = tuple(range(len(labels)))
+            if self.config.perturbed == "skip":
+                perturbed = _perturbed_labels(head.metadata, self._store, name)
+                stages = tuple(n for n in stages if labels[n] not in perturbed)
             e = len(episodes)
             for cam in cameras:
                 if cam not in reader.camera_names:
@@ -226,6 +250,7 @@ class KeyposeDataset(Dataset[dict[str, Any]]):
                     poses=_canonical_pose(head.ee_pose[kf]),
                     opens=head.gripper_open[kf].astype(np.float32),
                     labels=tuple(labels),
+                    stages=stages,
                     image_index=np.asarray(image_index, np.int64),
                 )
             )
@@ -239,10 +264,18 @@ class KeyposeDataset(Dataset[dict[str, Any]]):
         self._episodes = episodes
         self.camera_names: tuple[str, ...] = cameras
         self.episode_names: tuple[str, ...] = tuple(e.name for e in episodes)
-        self._index: list[tuple[int, int]] = [
-            (e, n) for e, ep in enumerate(episodes) for n in range(len(ep.labels))
-        ]
-        self._starts = np.cumsum([0] + [len(ep.labels) for ep in episodes])
+        self._index: list[tuple[int, int]] = [(e, n) for e, ep in enumerate(episodes) for n in ep.stages]
+        if not self._index:
+            raise StoreError(f"{self._store}: no stage left to sample (every stage is a perturbed one)")
+        self._starts = np.cumsum([0] + [len(ep.stages) for ep in episodes])
+        skipped = sum(len(ep.labels) - len(ep.stages) for ep in episodes)
+        if skipped:
+            logger.info(
+                "%s: %d perturbed stage(s) left out (DatasetConfig.perturbed = 'skip'), %d sampled",
+                self._store,
+                skipped,
+                len(self._index),
+            )
         self.bounds = bounds or compute_workspace_bounds(
             (ep.poses[:, :3] for ep in episodes), margin=self.config.bounds_margin
         )
