@@ -185,10 +185,12 @@ def test_a_real_run_refuses_a_twin_trained_checkpoint(
     # a checkpoint whose config.json does not record its data is refused too
     copy = tmp_path / "ckpt"
     shutil.copytree(default_checkpoint(), copy)
+    cfg = json.loads((copy / "config.json").read_text())
+    cfg.pop("data_source", None)
+    (copy / "config.json").write_text(json.dumps(cfg))
     assert checkpoint_data_source(copy) == "unknown"
     with pytest.raises(TwinCheckpointError, match="unknown"):
         check_checkpoint_origin(copy, accept_twin=False)
-    cfg = json.loads((copy / "config.json").read_text())
     (copy / "config.json").write_text(json.dumps({**cfg, "data_source": "real"}))
     check_checkpoint_origin(copy, accept_twin=False)
     # through the command: refused before any robot or camera is touched
