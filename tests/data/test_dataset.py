@@ -201,3 +201,8 @@ def test_perturbed_stages_are_left_out_unless_kept(tmp_path: Path, episode_facto
         KeyposeDataset(s, DatasetConfig(image_size=128))
     with pytest.raises(ValueError, match="perturbed"):
         DatasetConfig(perturbed="drop")  # type: ignore[arg-type]
+    only = EpisodeStore(tmp_path / "only", create=True)
+    every = {"perturbed_labels": ["pre-grasp", "grasp", "raise", "pre-release", "release"]}
+    only.write(dataclasses.replace(jittered, metadata=every))
+    with pytest.raises(StoreError, match="no stage left to sample"):
+        KeyposeDataset(only, DatasetConfig(image_size=128))
