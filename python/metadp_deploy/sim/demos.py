@@ -52,7 +52,7 @@ class DemoConfig:
             seeded per episode; :meth:`metadp_deploy.sim.tasks.base.Task.grasp_offset`), so that the
             demonstrations show off-centre grasps and the placement that corrects them. 0: centred grasps.
             Such an episode's metadata holds the offset (``grasp_offset_m``) and, as ``perturbed_labels``,
-            the stages whose targets it moved (:attr:`~metadp_deploy.sim.tasks.base.Task.GRASP_LABELS`),
+            the stages whose targets it moved (:attr:`~metadp_deploy.sim.tasks.base.Task.grasp_labels`),
             which training leaves out by default (``DatasetConfig.perturbed``).
     """
 
@@ -137,13 +137,13 @@ def run_one(cfg: DemoConfig, index: int) -> tuple[int, bool, str | None]:
         if not result.success:
             return index, False, result.error or "the success check failed at the end of the expert"
         episode = result.to_episode(episode_name(cfg.task, cfg.seed, index), depth=cfg.depth)
-        if cfg.grasp_jitter > 0.0 and env.task.GRASP_LABELS:
+        if cfg.grasp_jitter > 0.0 and env.task.grasp_labels:
             # the stages whose target the offset moves: the data layer leaves them out of training
             offset = [round(float(v), 6) for v in env.task.grasp_offset()]
             metadata = {
                 **episode.metadata,
                 "grasp_offset_m": offset,
-                "perturbed_labels": list(env.task.GRASP_LABELS),
+                "perturbed_labels": list(env.task.grasp_labels),
             }
             episode = dataclasses.replace(episode, metadata=metadata)
     EpisodeStore(cfg.out).write(episode, overwrite=False)

@@ -73,7 +73,7 @@ class Task(abc.ABC):
     num_variations: ClassVar[int] = 1
     #: the labels of the stages whose target :meth:`grasp_offset` moves (the approach and the grasp): the
     #: demonstrations of a jittered expert name them in ``perturbed_labels`` (none: the offset is unused)
-    GRASP_LABELS: ClassVar[tuple[str, ...]] = ()
+    grasp_labels: ClassVar[tuple[str, ...]] = ()
     #: world point the cameras look at, metres
     workspace_center: ClassVar[tuple[float, float, float]] = (0.5, 0.0, 0.05)
     #: maximum expert keyposes (to bound evaluation episodes)

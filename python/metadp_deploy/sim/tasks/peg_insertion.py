@@ -38,7 +38,7 @@ class PegInsertion(Task):
 
     name = "peg-insertion"
     robot = "ur3"
-    GRASP_LABELS = ("pre-grasp", "grasp")
+    grasp_labels = ("pre-grasp", "grasp")
     num_variations = 1
     workspace_center = (-0.3, 0.0, 0.03)
     region_low = (-0.38, -0.14)

@@ -47,7 +47,7 @@ class SquarePeg(Task):
 
     name = "square-peg"
     robot = "panda"
-    GRASP_LABELS = ("pre-grasp", "grasp")
+    grasp_labels = ("pre-grasp", "grasp")
     num_variations = len(COLORS)
     workspace_center = (0.5, 0.0, 0.04)
 
