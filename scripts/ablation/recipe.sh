@@ -6,6 +6,10 @@
 #   (c) no-ee         without the current EE token      (model.use_ee_token = false)
 #   (d) neither       3D Diffuser Actor's equivalent    (both off)
 # usage: scripts/ablation/recipe.sh WORK_DIR [STEPS [FINISH_STEPS]]
+# The budget, the same for all four: STEPS = 6000 at lr 3e-4, then to 8000 at lr 1e-4 (about 75 minutes per
+# variant on an idle 2-core CPU VM, plus about 20 minutes for its evaluation), from scratch on 300
+# demonstrations. It is about half the shipped checkpoint's 18000 steps, so that a variant fits one session
+# of that machine beside its other work; (a) is therefore not the shipped checkpoint.
 # Every step resumes: demonstrations already stored are skipped, a run with checkpoints continues
 # (--resume), an evaluation folder keeps its recorded episodes. Run it again after an interruption.
 # The results land in WORK_DIR/<variant>/eval/eval_info.json; scripts/ablation/table.py turns them into the
@@ -13,8 +17,8 @@
 # VARIANTS="metadp no-meta" trains and evaluates only those (default: all four, in this order).
 set -euo pipefail
 WORK=${1:?usage: recipe.sh WORK_DIR [STEPS [FINISH_STEPS]]}
-STEPS=${2:-12000}
-FINISH_STEPS=${3:-4000}
+STEPS=${2:-6000}
+FINISH_STEPS=${3:-2000}
 HERE=$(cd "$(dirname "$0")" && pwd)
 MDP=${MDP:-metadp-deploy}
 DEVICE=${DEVICE:-cpu}

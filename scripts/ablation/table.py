@@ -64,8 +64,17 @@ def evaluation(folder: Path) -> dict[str, Any] | None:
     if not summary:
         return None
     runs = [float(x) for x in summary["runs"]]
+    settings = dict(doc.get("settings", {}))
+    if "checkpoint" in settings:  # the committed JSON names the run inside WORK_DIR, not this machine's path
+        checkpoint = Path(str(settings["checkpoint"]))
+        try:
+            settings["checkpoint"] = (
+                checkpoint.resolve().relative_to(folder.parent.parent.resolve()).as_posix()
+            )
+        except ValueError:
+            settings["checkpoint"] = checkpoint.name
     return {
-        "settings": doc.get("settings", {}),
+        "settings": settings,
         "runs": runs,
         "median": statistics.median(runs),
         "min": min(runs),

@@ -1,0 +1,62 @@
+"""``scripts/ablation/table.py``: the ablation's README table and JSON from what the recipe leaves behind."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "ablation" / "table.py"
+
+
+def _table() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("ablation_table", SCRIPT)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {SCRIPT}")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _variant(work: Path, name: str, runs: list[float]) -> None:
+    run = work / name / "run"
+    run.mkdir(parents=True)
+    lines = ["step,split,loss,steps_per_s,pos_err_mm,rot_err_deg,open_acc"]
+    lines += [f"{s},train,1.0,2.0,,," for s in (100, 200)]
+    lines += [f"{s},val,1.0,,{e},1.0,1.0" for s, e in ((100, 30.0), (200, 10.0))]
+    (run / "metrics.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    ev = work / name / "eval"
+    ev.mkdir()
+    info = {
+        "settings": {"robot": "sim-ur3", "checkpoint": str(run), "backend": "emulator", "samples": 16},
+        "episodes": [],
+        "summary": {"peg-insertion": {"episodes": 25 * len(runs), "runs": runs, "outcomes": {}}},
+    }
+    (ev / "eval_info.json").write_text(json.dumps(info), encoding="utf-8")
+
+
+def test_table_reads_finished_variants_and_lists_the_rest(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _variant(tmp_path, "metadp", [0.8, 0.96, 0.88, 0.92, 0.84])
+    _variant(tmp_path, "neither", [0.4, 0.5, 0.6, 0.5, 0.3])
+    assert _table().main(str(tmp_path)) == 0
+    doc = json.loads((tmp_path / "ablation.json").read_text(encoding="utf-8"))
+    rows = {r["variant"]: r for r in doc["variants"]}
+    assert list(rows) == ["metadp", "no-meta", "no-ee", "neither"]
+    metadp = rows["metadp"]
+    assert metadp["eval"]["median"] == pytest.approx(0.88)
+    assert (metadp["eval"]["min"], metadp["eval"]["max"]) == (0.8, 0.96)
+    # the checkpoint is recorded relative to WORK_DIR: no machine path in the committed JSON
+    assert metadp["eval"]["settings"]["checkpoint"] == "metadp/run"
+    assert metadp["training"]["steps"] == 200
+    assert metadp["training"]["train_seconds"] == pytest.approx(100.0)
+    assert metadp["training"]["val_pos_err_mm"] == pytest.approx(20.0)
+    assert rows["no-meta"]["eval"] is None and rows["no-meta"]["training"] is None
+    out = capsys.readouterr().out
+    assert "**88%** (80%–96%)" in out
+    assert "**50%** (30%–60%)" in out
+    assert out.count("not evaluated yet") == 2
