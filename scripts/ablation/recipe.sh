@@ -28,10 +28,12 @@ VARIANTS=${VARIANTS:-metadp no-meta no-ee neither}
 $MDP sim-demos --task peg-insertion --episodes 100 --seed 0 --out "$WORK/demos" --no-progress
 $MDP sim-demos --task peg-insertion --episodes 200 --seed 1 --grasp-jitter 8 --out "$WORK/demos" --no-progress
 
-switches() {  # the [model] table of a variant
+# The [model] table of a variant. The EE token joins residually (policy README, "The EE token's fusion": with
+# the plain MLP form and the meta vector, the rotation was not learnt in the first 1000 steps).
+switches() {
     case "$1" in
-        metadp) printf '[model]\nuse_meta = true\nuse_ee_token = true\n' ;;
-        no-meta) printf '[model]\nuse_meta = false\nuse_ee_token = true\n' ;;
+        metadp) printf '[model]\nuse_meta = true\nuse_ee_token = true\nee_fusion = "residual"\n' ;;
+        no-meta) printf '[model]\nuse_meta = false\nuse_ee_token = true\nee_fusion = "residual"\n' ;;
         no-ee) printf '[model]\nuse_meta = true\nuse_ee_token = false\n' ;;
         neither) printf '[model]\nuse_meta = false\nuse_ee_token = false\n' ;;
     esac

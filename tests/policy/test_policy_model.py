@@ -168,6 +168,44 @@ def test_ablation_no_ee_token_removes_exactly_the_ee_parameters(tiny_cfg: ModelC
     assert all(full[k] == ablated[k] for k in ablated)
 
 
+def _head_at(model: MetaDPModel, batch: PreparedBatch, ee_shift: float) -> torch.Tensor:
+    moved = dataclasses.replace(batch, ee_pos=batch.ee_pos + ee_shift)
+    ctx = model.encode(*moved.encode_args())
+    return model.head(ctx, batch.x0, model.control(torch.tensor([0, 10, 50, 99]), batch.meta))
+
+
+def test_residual_ee_fusion_starts_without_the_ee_token_and_learns_to_use_it(
+    tiny_cfg: ModelConfig, batch: PreparedBatch
+) -> None:
+    """``ee_fusion = "residual"``: ``traj + MLP([traj; ee])`` with a zero last layer. At initialisation the
+    current EE position cannot change the output (the ``mlp`` form's output does change); one optimiser step
+    later it does; the parameters are the ``mlp`` form's, name for name."""
+    torch.manual_seed(0)
+    mlp = MetaDPModel(tiny_cfg).eval()
+    torch.manual_seed(0)
+    residual = MetaDPModel(dataclasses.replace(tiny_cfg, ee_fusion="residual")).eval()
+    assert {n: p.shape for n, p in mlp.named_parameters()} == {
+        n: p.shape for n, p in residual.named_parameters()
+    }
+    with torch.no_grad():
+        assert not torch.allclose(_head_at(mlp, batch, 0.0), _head_at(mlp, batch, 0.5))
+        torch.testing.assert_close(_head_at(residual, batch, 0.0), _head_at(residual, batch, 0.5))
+    opt = torch.optim.SGD(residual.parameters(), lr=0.1)
+    _head_at(residual, batch, 0.0).square().sum().backward()
+    opt.step()
+    with torch.no_grad():
+        assert not torch.allclose(_head_at(residual, batch, 0.0), _head_at(residual, batch, 0.5))
+
+
+def test_ee_fusion_defaults_to_the_checkpoints_before_it_and_refuses_unknown_forms() -> None:
+    from metadp_deploy.config import ConfigError, from_dict
+
+    assert from_dict(ModelConfig, {}).ee_fusion == "mlp"  # a config.json written before the option
+    assert from_dict(ModelConfig, {"ee_fusion": "residual"}).ee_fusion == "residual"
+    with pytest.raises(ConfigError, match="ee_fusion"):
+        from_dict(ModelConfig, {"ee_fusion": "sum"})
+
+
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim"])
 def test_cached_uncached_and_naive_sampling_agree(
     tiny_cfg: ModelConfig, batch: PreparedBatch, sampler: Literal["ddpm", "ddim"]

@@ -172,6 +172,11 @@ class ModelConfig:
             (3D Diffuser Actor). A batch item with no token inside keeps all its valid tokens.
         use_meta: the meta vector m drives FiLM with t (off: ablation "w/o meta vector", t alone).
         use_ee_token: the current-EE token (off: ablation "w/o current endpos": no current-pose input at all).
+        ee_fusion: how the EE token joins the noisy-keypose token. ``mlp``: the token becomes
+            ``MLP([traj; ee])`` (the paper's wording, and every checkpoint before this option). ``residual``:
+            ``traj + MLP([traj; ee])`` with the MLP's last layer zero-initialised, so the noisy estimate's own
+            features pass unchanged and training starts from the model without the EE token (policy README,
+            "The EE token's fusion").
         film_ffn: FiLM also modulates the FFN input of each head layer (as 3D Diffuser Actor's AdaLN does).
         lang_dropout: dropout of the language attention layers.
         meta_labels: ordered label vocabulary; index i is row i of the meta embedding.
@@ -197,6 +202,7 @@ class ModelConfig:
     token_crop: float | None = None
     use_meta: bool = True
     use_ee_token: bool = True
+    ee_fusion: Literal["mlp", "residual"] = "mlp"
     film_ffn: bool = True
     lang_dropout: float = 0.1
     meta_labels: tuple[str, ...] = ("pre-grasp", "grasp", "pull", "raise", "pre-release", "release")

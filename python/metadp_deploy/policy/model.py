@@ -8,10 +8,11 @@ tokens):
    (a learnable ``F``-vector placed at the current gripper xyz) cross-attends to the full scene
    (``ee_layers``); FPS keeps ``K`` scene tokens. → :class:`SceneContext`.
 2. :meth:`MetaDPModel.head` (once per denoising step): noisy ``[pos(3), rot6D(6)]`` → Linear → language
-   attention → fusion with the EE token (MLP on ``[traj; ee]``) → ``cross_layers`` × cross-attention to all
-   ``N`` tokens → ``self_layers`` × self-attention over ``[traj; K FPS tokens]`` → separate rotation and
-   position branches (``branch_layers`` each) → ``ε_rot (6)``, ``ε_pos (3)`` and the openness logit (from the
-   position branch). Output ``(B, 10) = [ε_pos, ε_rot, open_logit]``.
+   attention → fusion with the EE token (MLP on ``[traj; ee]``, or ``traj +`` that MLP: ``ee_fusion``) →
+   ``cross_layers`` × cross-attention to all ``N`` tokens → ``self_layers`` × self-attention over
+   ``[traj; K FPS tokens]`` → separate rotation and position branches (``branch_layers`` each) →
+   ``ε_rot (6)``, ``ε_pos (3)`` and the openness logit (from the position branch).
+   Output ``(B, 10) = [ε_pos, ε_rot, open_logit]``.
 3. :class:`ControlModule`: ``γ, β = P_t(SiLU(MLP(sin(t)))) + P_m(SiLU(m))`` per FiLM site, zero-initialised;
    every head attention (and, with ``film_ffn``, every head FFN input) is modulated by it (Eq. 4).
 
@@ -222,6 +223,10 @@ class MetaDPModel(nn.Module):
             self.ee_attn = nn.ModuleList([RelativeAttentionLayer(w, h) for _ in range(cfg.ee_layers)])
             self.ee_ffn = nn.ModuleList([FeedForward(w) for _ in range(cfg.ee_layers)])
             self.fuse = nn.Sequential(nn.Linear(2 * w, w), nn.ReLU(), nn.Linear(w, w))
+            if cfg.ee_fusion == "residual":  # starts as the identity on the noisy-keypose token
+                last = cast(nn.Linear, self.fuse[2])
+                nn.init.zeros_(last.weight)
+                nn.init.zeros_(last.bias)
         self.traj_encoder = nn.Linear(9, w)
         self.traj_lang = LanguageAttentionLayer(w, h, cfg.lang_dropout, ffn=False)
         self.register_buffer("traj_sem", sinusoidal_embedding(torch.zeros(1), w)[None], persistent=False)
@@ -364,7 +369,8 @@ class MetaDPModel(nn.Module):
         sem: torch.Tensor = self.traj_sem  # type: ignore[assignment]
         traj = self.traj_lang(traj, lang_kv, ctx.lang_mask, sem_pos=sem) + sem
         if self.fuse is not None and ctx.ee is not None:
-            traj = self.fuse(torch.cat([traj, ctx.ee], dim=-1))
+            fused = self.fuse(torch.cat([traj, ctx.ee], dim=-1))
+            traj = traj + fused if self.cfg.ee_fusion == "residual" else fused
         block = 0
         for i, blk in enumerate(_blocks(self.cross)):
             kv = (
