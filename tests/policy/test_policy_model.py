@@ -191,7 +191,7 @@ def test_residual_ee_fusion_starts_without_the_ee_token_and_learns_to_use_it(
         assert not torch.allclose(_head_at(mlp, batch, 0.0), _head_at(mlp, batch, 0.5))
         torch.testing.assert_close(_head_at(residual, batch, 0.0), _head_at(residual, batch, 0.5))
     opt = torch.optim.SGD(residual.parameters(), lr=0.1)
-    _head_at(residual, batch, 0.0).square().sum().backward()
+    _head_at(residual, batch, 0.0).square().sum().backward()  # type: ignore[no-untyped-call]
     opt.step()
     with torch.no_grad():
         assert not torch.allclose(_head_at(residual, batch, 0.0), _head_at(residual, batch, 0.5))
