@@ -1,4 +1,4 @@
-"""``scripts/ablation/table.py``: the ablation's README table and JSON from what the recipe leaves behind."""
+"""``scripts/ablation/``: the ablation's table and JSON (``table.py``) and the fusion check's windows."""
 
 from __future__ import annotations
 
@@ -9,13 +9,15 @@ from types import ModuleType
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "ablation" / "table.py"
+SCRIPTS = Path(__file__).resolve().parents[2] / "scripts" / "ablation"
 
 
-def _table() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("ablation_table", SCRIPT)
+def _script(name: str) -> ModuleType:
+    """Load ``scripts/ablation/<name>`` as a module."""
+    path = SCRIPTS / name
+    spec = importlib.util.spec_from_file_location(path.stem, path)
     if spec is None or spec.loader is None:
-        raise ImportError(f"cannot load {SCRIPT}")
+        raise ImportError(f"cannot load {path}")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -43,7 +45,7 @@ def test_table_reads_finished_variants_and_lists_the_rest(
 ) -> None:
     _variant(tmp_path, "metadp", [0.8, 0.96, 0.88, 0.92, 0.84])
     _variant(tmp_path, "neither", [0.4, 0.5, 0.6, 0.5, 0.3])
-    assert _table().main(str(tmp_path)) == 0
+    assert _script("table.py").main(str(tmp_path)) == 0
     doc = json.loads((tmp_path / "ablation.json").read_text(encoding="utf-8"))
     rows = {r["variant"]: r for r in doc["variants"]}
     assert list(rows) == ["metadp", "no-meta", "no-ee", "neither"]
@@ -60,3 +62,21 @@ def test_table_reads_finished_variants_and_lists_the_rest(
     assert "**88%** (80%–96%)" in out
     assert "**50%** (30%–60%)" in out
     assert out.count("not evaluated yet") == 2
+
+
+def test_fusion_check_averages_each_100_steps(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    lines = ["step,split,loss,loss_pos,loss_rot,steps_per_s"]
+    lines += [f"{s},train,1.0,0.5,{0.8 if s <= 100 else 0.2},1.0" for s in range(10, 210, 10)]
+    lines += ["100,val,1.0,,,"]
+    (run / "metrics.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    out = tmp_path / "out"
+    assert _script("fusion_check.py").main([str(out), "300", f"a run={run}"]) == 0
+    doc = json.loads((out / "fusion_check.json").read_text(encoding="utf-8"))
+    assert doc["window_ends"] == [100, 200, 300]
+    assert doc["runs"]["a run"]["loss_rot"] == [0.8, 0.2, None]  # the run has not reached step 300
+    assert doc["runs"]["a run"]["loss_pos"] == [0.5, 0.5, None]
+    assert (out / "fusion_check.png").stat().st_size > 0
+    assert "| a run | 0.80 / 0.20 / " in capsys.readouterr().out
+    assert _script("fusion_check.py").main([str(out), "300", "no-equals-sign"]) == 2
