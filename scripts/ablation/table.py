@@ -79,7 +79,8 @@ def evaluation(folder: Path) -> dict[str, Any] | None:
         "median": statistics.median(runs),
         "min": min(runs),
         "max": max(runs),
-        "episodes_per_run": summary.get("episodes"),
+        "episodes": summary.get("episodes"),  # all runs together
+        "episodes_per_run": int(summary["episodes"]) // len(runs) if summary.get("episodes") else None,
         "outcomes": summary.get("outcomes", {}),
     }
 

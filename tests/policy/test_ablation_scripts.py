@@ -52,6 +52,7 @@ def test_table_reads_finished_variants_and_lists_the_rest(
     metadp = rows["metadp"]
     assert metadp["eval"]["median"] == pytest.approx(0.88)
     assert (metadp["eval"]["min"], metadp["eval"]["max"]) == (0.8, 0.96)
+    assert (metadp["eval"]["episodes"], metadp["eval"]["episodes_per_run"]) == (125, 25)
     # the checkpoint is recorded relative to WORK_DIR: no machine path in the committed JSON
     assert metadp["eval"]["settings"]["checkpoint"] == "metadp/run"
     assert metadp["training"]["steps"] == 200
@@ -62,6 +63,24 @@ def test_table_reads_finished_variants_and_lists_the_rest(
     assert "**88%** (80%–96%)" in out
     assert "**50%** (30%–60%)" in out
     assert out.count("not evaluated yet") == 2
+
+
+def test_committed_records_rebuild_the_table(tmp_path: Path) -> None:
+    """``results/`` holds each finished variant in WORK_DIR's layout; table.py reads it as it is."""
+    results = Path(__file__).resolve().parents[2] / "scripts" / "ablation" / "results"
+    work = tmp_path / "results"
+    for variant in ("metadp", "no-meta", "no-ee", "neither"):
+        for part in ("run/metrics.csv", "eval/eval_info.json"):
+            src = results / variant / part
+            if src.is_file():
+                (work / variant / part).parent.mkdir(parents=True, exist_ok=True)
+                (work / variant / part).write_bytes(src.read_bytes())
+    assert _script("table.py").main(str(work)) == 0
+    rebuilt = json.loads((work / "ablation.json").read_text(encoding="utf-8"))
+    committed = json.loads((results / "ablation.json").read_text(encoding="utf-8"))
+    assert rebuilt == committed
+    metadp = {r["variant"]: r for r in rebuilt["variants"]}["metadp"]
+    assert metadp["eval"]["episodes"] == 125 and metadp["training"]["steps"] == 8000
 
 
 def test_fusion_check_averages_each_100_steps(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
