@@ -12,7 +12,7 @@
 # chain of runs, each one session long, each starting from the weights the one before packaged (INIT_FROM; the
 # step count goes on, so STEPS is the chain's total). Until the chain reaches the goal (>= 80 % over 5 x 25), a
 # stage packages into scripts/panda_checkpoint/stage/ (PACKAGE_TO) and sim-panda keeps its smoke-run default:
-#   stage 1 (December 24), from scratch at lr 3e-4 (STAGES.md: where each stage stopped, what it reached):
+#   stage 1 (December 25, residual EE fusion), from scratch at lr 3e-4 (STAGES.md: where each stage stopped):
 #     PACKAGE_TO=scripts/panda_checkpoint/stage EVAL_RUNS=0 recipe.sh WORK 5000 0
 #   next: INIT_FROM=scripts/panda_checkpoint/stage PACKAGE_TO=... recipe.sh WORK2 STEPS FINISH_STEPS
 # EVAL_RUNS=N sets the evaluation's runs of 25 episodes (default 5, the README's protocol; 0: none).
