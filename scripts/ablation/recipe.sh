@@ -13,7 +13,8 @@
 # Every step resumes: demonstrations already stored are skipped, a run with checkpoints continues
 # (--resume), an evaluation folder keeps its recorded episodes. Run it again after an interruption.
 # The results land in WORK_DIR/<variant>/eval/eval_info.json; scripts/ablation/table.py turns them into the
-# README's table and WORK_DIR/ablation.json (commit that JSON next to this script).
+# README's table and WORK_DIR/ablation.json. Copy each finished variant's metrics.csv and eval folder into
+# results/<variant>/ (same layout; results/README.md) and run table.py on results/ for the committed JSON.
 # VARIANTS="metadp no-meta" trains and evaluates only those (default: all four, in this order).
 set -euo pipefail
 WORK=${1:?usage: recipe.sh WORK_DIR [STEPS [FINISH_STEPS]]}
