@@ -58,6 +58,7 @@ __all__ = [
     "PolicyNode",
     "PredictionError",
     "Predictor",
+    "stale_frames",
 ]
 
 
@@ -77,6 +78,30 @@ class PredictionError(RuntimeError):
     def __init__(self, message: str, kind: str = "policy_error") -> None:
         super().__init__(message)
         self.kind = kind
+
+
+def stale_frames(
+    names: Sequence[str], latest: dict[str, CameraFrame], not_before: float, now: float, max_age: float
+) -> list[str]:
+    """What keeps each camera's latest frame from being used, as ``"name: reason"``; empty when all are fresh.
+
+    Args:
+        names: the cameras the policy needs.
+        latest: the newest frame received per camera.
+        not_before: frames captured before this (s, epoch) predate the request.
+        now: the current time (s, epoch).
+        max_age: the oldest a frame may be (s).
+    """
+    out = []
+    for name in names:
+        frame = latest.get(name)
+        if frame is None:
+            out.append(f"{name}: no frame received")
+        elif frame.t_capture < not_before:
+            out.append(f"{name}: captured {not_before - frame.t_capture:.2f} s before the request")
+        elif now - frame.t_capture > max_age:
+            out.append(f"{name}: {now - frame.t_capture:.2f} s old (limit {max_age} s)")
+    return out
 
 
 class StallMonitor:
@@ -350,18 +375,13 @@ class PolicyNode(Node):
         names = self.predictor.camera_names
         with self._cond:
             while True:
-                now = time.time()
-                got = {n: self._latest[n] for n in names if n in self._latest}
-                ok = len(got) == len(names) and all(
-                    f.t_capture >= not_before and now - f.t_capture <= max_age for f in got.values()
-                )
-                if ok:
-                    return got
+                stale = stale_frames(names, self._latest, not_before, time.time(), max_age)
+                if not stale:
+                    return {n: self._latest[n] for n in names}
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    missing = [n for n in names if n not in got or got[n].t_capture < not_before]
                     raise PredictionError(
-                        f"no fresh frames from camera(s) {missing} within {self.frame_timeout} s", "no_frames"
+                        f"no fresh frames within {self.frame_timeout} s: {'; '.join(stale)}", "no_frames"
                     )
                 self._cond.wait(min(remaining, 0.05))
                 self.beat()  # a bounded wait inside the worker: still making progress
